@@ -1,0 +1,217 @@
+"""The ``parta2`` command: parses arguments and calls the library.
+
+Each subcommand is a small function that imports what it needs lazily (so
+``parta2 --help`` is instant) and calls one library function with plain
+arguments. User-facing errors (:class:`~parta2.errors.Parta2Error`, bad
+files) print one line and exit 1; a subcommand that is not built yet says so
+and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from parta2 import __version__
+from parta2.errors import Parta2Error
+
+EXIT_ERROR = 1
+EXIT_NOT_BUILT = 2
+
+
+class NotBuiltError(Exception):
+    """A subcommand whose implementation has not landed yet."""
+
+
+def _need(module: str, name: str):
+    """Import ``module.name`` or raise NotBuiltError if that part is not built."""
+    import importlib
+
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name and (exc.name == module or module.startswith(exc.name + ".")):
+            raise NotBuiltError(f"{module} is not built yet") from exc
+        raise
+    try:
+        return getattr(mod, name)
+    except AttributeError as exc:
+        raise NotBuiltError(f"{module}.{name} is not built yet") from exc
+
+
+def _classes(text: str | None) -> list[str] | None:
+    return None if text is None else [c.strip() for c in text.split(",") if c.strip()]
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def cmd_synth(args) -> int:
+    generate_dataset = _need("parta2.data.synthetic", "generate_dataset")
+    generate_dataset(
+        out=Path(args.out),
+        frames=args.frames,
+        seed=args.seed,
+        val_fraction=args.val_fraction,
+        beams=args.beams,
+        images=args.images,
+        progress=not args.quiet,
+    )
+    print(f"wrote {args.frames} frames to {args.out}")
+    return 0
+
+
+def cmd_prepare(args) -> int:
+    build_database = _need("parta2.data.database", "build_database")
+    summary = build_database(
+        Path(args.data), split=args.split, classes=_classes(args.classes), progress=not args.quiet
+    )
+    print(summary)
+    return 0
+
+
+def cmd_eval(args) -> int:
+    evaluate_folders = _need("parta2.eval.kitti", "evaluate_folders")
+    format_table = _need("parta2.eval.kitti", "format_table")
+    classes = _classes(args.classes) or ["Car", "Pedestrian", "Cyclist"]
+    result = evaluate_folders(
+        Path(args.gt), Path(args.det), split_file=Path(args.split) if args.split else None,
+        classes=classes,
+    )
+    print(format_table(result))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def cmd_train(args) -> int:
+    train_main = _need("parta2.engine.train", "train_from_args")
+    return train_main(args)
+
+
+def cmd_evaluate(args) -> int:
+    evaluate_main = _need("parta2.engine.evaluate", "evaluate_from_args")
+    return evaluate_main(args)
+
+
+def cmd_detect(args) -> int:
+    detect_main = _need("parta2.engine.inference", "detect_from_args")
+    return detect_main(args)
+
+
+def cmd_viz(args) -> int:
+    viz_main = _need("parta2.viz.bev", "viz_from_args")
+    return viz_main(args)
+
+
+def cmd_demo(args) -> int:
+    demo_main = _need("parta2.engine.demo", "run_demo")
+    return demo_main(Path(args.out), fast=args.fast)
+
+
+# --------------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="parta2",
+        description="Part-A2 net LiDAR 3D object detection (KITTI format), CPU and CUDA.",
+    )
+    p.add_argument("--version", action="version", version=f"parta2 {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("synth", help="simulate a 64-beam LiDAR world as a KITTI-format dataset")
+    s.add_argument("--out", required=True, help="dataset root to write")
+    s.add_argument("--frames", type=int, required=True, help="number of frames")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--val-fraction", type=float, default=0.5, help="fraction of frames in val")
+    s.add_argument("--beams", type=int, default=64, help="LiDAR beams (64 = HDL-64E)")
+    s.add_argument("--images", action="store_true", help="also write image_2 PNG renderings")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_synth)
+
+    s = sub.add_parser("prepare", help="build the ground-truth sampling database of a dataset")
+    s.add_argument("--data", required=True, help="KITTI-layout dataset root")
+    s.add_argument("--split", default="train")
+    s.add_argument("--classes", default=None, help="comma-separated (default Car,Pedestrian,Cyclist)")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_prepare)
+
+    s = sub.add_parser("train", help="train a Part-A2 model")
+    s.add_argument("--config", required=True, help="YAML config (see configs/)")
+    s.add_argument("--data", required=True, help="KITTI-layout dataset root")
+    s.add_argument("--out", required=True, help="run folder")
+    s.add_argument("--epochs", type=int, default=None)
+    s.add_argument("--batch-size", type=int, default=None)
+    s.add_argument("--resume", action="store_true", help="continue from RUN/checkpoints/last.pt")
+    s.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
+    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set train.lr=0.003 (repeatable)")
+    s.set_defaults(func=cmd_train)
+
+    s = sub.add_parser("evaluate", help="run a checkpoint on a split: KITTI results + metrics.json")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--data", required=True)
+    s.add_argument("--split", default="val")
+    s.add_argument("--out", required=True)
+    s.add_argument("--device", default=None)
+    s.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("eval", help="the KITTI metric on label/result folders")
+    s.add_argument("--gt", required=True, help="folder of KITTI label files")
+    s.add_argument("--det", required=True, help="folder of KITTI result files (16 fields)")
+    s.add_argument("--split", default=None, help="ImageSets file of frame ids (default: every label)")
+    s.add_argument("--classes", default=None, help="comma-separated (default Car,Pedestrian,Cyclist)")
+    s.add_argument("--json", default=None, help="write the results as JSON here")
+    s.set_defaults(func=cmd_eval)
+
+    s = sub.add_parser("detect", help="run a checkpoint on .bin/.npy/.pcd files")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("inputs", nargs="+", metavar="INPUT")
+    s.add_argument("--out", required=True)
+    s.add_argument("--calib", default=None, help="KITTI calib file (for camera-frame labels)")
+    s.add_argument("--format", choices=["kitti", "json"], default="kitti")
+    s.add_argument("--device", default=None)
+    s.set_defaults(func=cmd_detect)
+
+    s = sub.add_parser("viz", help="BEV pictures and an interactive 3D HTML page")
+    s.add_argument("--checkpoint", default=None)
+    s.add_argument("--det", default=None, help="KITTI result folder instead of a checkpoint")
+    s.add_argument("--data", required=True)
+    s.add_argument("--split", default="val")
+    s.add_argument("--frames", default=None, help="comma-separated frame ids (default: first 4)")
+    s.add_argument("--out", required=True)
+    s.add_argument("--html", action="store_true", help="also write interactive HTML pages")
+    s.set_defaults(func=cmd_viz)
+
+    s = sub.add_parser("demo", help="synthesise data, train a small model, evaluate, draw")
+    s.add_argument("--out", default="demo_out")
+    s.add_argument("--fast", action="store_true", help="a much smaller run (smoke test)")
+    s.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return EXIT_ERROR
+    try:
+        return int(args.func(args) or 0)
+    except NotBuiltError as exc:
+        print(f"parta2 {args.command}: not built yet ({exc})", file=sys.stderr)
+        return EXIT_NOT_BUILT
+    except (Parta2Error, FileNotFoundError) as exc:
+        print(f"parta2 {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print(f"parta2 {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""parta2.geometry"""
