@@ -1,0 +1,124 @@
+"""Run every ``benchmarks/bench_*.py`` and rewrite ``benchmarks/RESULTS.md``.
+
+Each benchmark script exposes ``main() -> dict`` (figure name -> value) and
+prints its own details. This driver runs each one in a fresh process (so peak
+RSS figures are per benchmark), collects the dicts, and writes one Markdown
+file with the machine, torch version and thread count at the top.
+
+Usage: ``python benchmarks/run_all.py [NAME ...]`` (names without ``bench_``;
+default: all). ``make bench`` runs it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "RESULTS.md"
+
+_DRIVER = """
+import importlib.util, json, sys
+spec = importlib.util.spec_from_file_location("bench", sys.argv[1])
+mod = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(mod)
+result = mod.main()
+with open(sys.argv[2], "w") as fh:
+    json.dump(result if isinstance(result, dict) else {"result": result}, fh, default=str)
+"""
+
+
+def machine_description() -> dict:
+    import torch
+
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch": torch.__version__,
+        "torch threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+
+
+def _fmt(value) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def run_one(script: Path) -> tuple[dict | None, str, float]:
+    with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as tmp:
+        out_json = tmp.name
+    start = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-c", _DRIVER, str(script), out_json],
+        capture_output=True,
+        text=True,
+        cwd=HERE.parent,
+    )
+    elapsed = time.perf_counter() - start
+    log = proc.stdout + (("\n" + proc.stderr) if proc.returncode else "")
+    result = None
+    if proc.returncode == 0:
+        with open(out_json) as fh:
+            result = json.load(fh)
+    os.unlink(out_json)
+    return result, log, elapsed
+
+
+def main(argv: list[str]) -> int:
+    scripts = sorted(HERE.glob("bench_*.py"))
+    if argv:
+        wanted = {f"bench_{n.removeprefix('bench_').removesuffix('.py')}.py" for n in argv}
+        scripts = [s for s in scripts if s.name in wanted]
+    machine = machine_description()
+    lines = [
+        "# Benchmark results",
+        "",
+        "Written by `make bench` (`python benchmarks/run_all.py`); every figure is the",
+        "median of several runs unless the script says otherwise.",
+        "",
+        "| machine | |",
+        "|---|---|",
+        *[f"| {k} | {v} |" for k, v in machine.items()],
+        "",
+    ]
+    failed = 0
+    for script in scripts:
+        print(f"== {script.name}", flush=True)
+        result, log, elapsed = run_one(script)
+        print(log, flush=True)
+        lines += [f"## {script.stem}", "", f"`python benchmarks/{script.name}` ({elapsed:.0f} s)", ""]
+        if result is None:
+            failed += 1
+            lines += ["**failed**:", "", "```", log.strip()[-3000:], "```", ""]
+            continue
+        lines += ["| figure | value |", "|---|---|"]
+        lines += [f"| {k} | {_fmt(v)} |" for k, v in result.items()]
+        lines += ["", "<details><summary>output</summary>", "", "```", log.strip(), "```", "",
+                  "</details>", ""]
+    if not argv:
+        RESULTS.write_text("\n".join(lines))
+        print(f"wrote {RESULTS}")
+    else:
+        print("\n".join(lines))
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
