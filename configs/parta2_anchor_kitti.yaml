@@ -1,0 +1,60 @@
+# Part-A2-anchor on KITTI, paper defaults (DESIGN.md §4; OpenPCDet PartA2.yaml where the paper is silent).
+description: "Part-A2-anchor, KITTI, 3 classes, paper settings"
+data:
+  classes: [Car, Pedestrian, Cyclist]
+  point_cloud_range: [0.0, -40.0, -3.0, 70.4, 40.0, 1.0]
+  voxel_size: [0.05, 0.05, 0.1]        # grid 1408 x 1600 x 40
+  max_points_per_voxel: 5
+  max_voxels_train: 16000
+  max_voxels_test: 40000
+  fov_crop: true
+model:
+  variant: anchor
+  stage_one_only: false
+  use_part_supervision: true
+  backbone:
+    encoder_channels: [16, 32, 64, 64]
+    decoder_channels: [64, 64, 32, 16]
+    decoder_fusion: residual
+    bev_channels: 128                  # x height 2 = 256 BEV channels
+    bev_height: 2
+  rpn:
+    layer_nums: [5, 5]
+    layer_strides: [1, 2]
+    num_filters: [128, 256]
+    upsample_strides: [1, 2]
+    num_upsample_filters: [256, 256]
+  point_head:
+    focal_alpha: 0.25
+    focal_gamma: 2.0
+    gt_extra_width: [0.2, 0.2, 0.2]
+  anchor_head:
+    anchors:
+      - {class_name: Car, size: [3.9, 1.6, 1.56], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.6, unmatched_threshold: 0.45}
+      - {class_name: Pedestrian, size: [0.8, 0.6, 1.73], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.5, unmatched_threshold: 0.35}
+      - {class_name: Cyclist, size: [1.76, 0.6, 1.73], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.5, unmatched_threshold: 0.35}
+    iou_type: axis_aligned
+  proposal:
+    train: {pre_max: 9000, post_max: 512, iou_threshold: 0.8}
+    test: {pre_max: 9000, post_max: 100, iou_threshold: 0.7}
+  roi_head:
+    pool_size: [14, 14, 14]
+    roi_per_image: 128
+    fg_fraction: 0.5
+    fg_iou: 0.55
+    score_type: iou
+    score_threshold: 0.1
+    nms_threshold: 0.01
+    max_detections: 100
+  loss:
+    seg: 1.0
+    part: 1.0
+    rpn_cls: 1.0
+    rpn_box: 2.0          # lambda
+    rpn_dir: 0.1          # beta inside L_box (effective 0.2)
+train:
+  optimizer: adam
+  lr: 0.001
+  schedule: cosine
+  epochs: 50
+  batch_size: 6

@@ -1,0 +1,9 @@
+"""KITTI format: readers/writers (``io``), calibration (``calibration``), dataset.
+
+Public names are re-exported here, one import line per module.
+"""
+# ruff: noqa: F401, I001  (re-exports: the package's public API, one line per module)
+
+from parta2.data.kitti.calibration import Calibration, read_calib, write_calib
+from parta2.data.kitti.io import DEFAULT_IMAGE_SIZE, KittiObject, image_size, format_label_line, parse_label_line, read_label, write_label, read_split, read_velodyne, write_split, write_velodyne
+from parta2.data.kitti.dataset import KittiDataset

@@ -1,0 +1,177 @@
+"""KITTI labels of a simulated frame: 2D boxes, truncation, occlusion, alpha, DontCare.
+
+Definitions (documented here once; the tests check them):
+
+- **Field of view.** An object is in view when its 3D box, clipped to the
+  camera's near plane (rect z >= ``NEAR_PLANE``), projects onto image_2
+  (1242 x 375) with a non-empty overlap.
+- **2D box** (``bbox``): the projection through P2 of the 3D box's 8 corners
+  (plus, for a box crossing the near plane, the points where its 12 edges cross
+  that plane), clipped to ``[0, W-1] x [0, H-1]``. (KITTI's boxes were drawn
+  around the visible object in the image; the projected 3D box is a little
+  larger.)
+- **Truncation**: the fraction of the unclipped 2D box's area outside the
+  image, ``1 - area(clipped) / area(unclipped)``, in [0, 1].
+- **Occlusion**: every ray that would hit the object if it were alone in the
+  world is a *would-be hit*; the occluded fraction is the share of them whose
+  nearest hit belongs to another object (the ground does not occlude; the
+  object's own parts — self-occlusion — do not count). Level 0 if the fraction
+  is below ``OCC_PARTLY`` (10 %), 1 below ``OCC_LARGELY`` (50 %), else 2. An
+  object no ray reaches gets 2.
+- **alpha** = ``rotation_y - atan2(x, z)`` of the label's location, wrapped to
+  [-pi, pi).
+- **Which objects get labels**: every target-class object (Car, Van, Truck,
+  Pedestrian, Cyclist) in view whose location is at most ``LABEL_MAX_DEPTH``
+  (70 m) in front of the camera and that at least ``min_visible_rays``
+  unoccluded rays reach (default 1: KITTI's 3D boxes were fitted in the point
+  cloud, so an object no ray sees has no label; heavily occluded ones do).
+  ``min_visible_rays=0`` labels hidden objects too (occlusion 2), for tests
+  of hand-built scenes. A target in view beyond that depth that the LiDAR sees
+  becomes a ``DontCare`` region instead, as KITTI marks distant unlabelled
+  objects. Labels come in scene order, DontCare lines last.
+- Numbers are rounded to 2 decimals, the precision of KITTI's label files,
+  so the in-memory objects equal what ``read_label`` returns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from parta2.data.kitti import Calibration, KittiObject
+from parta2.geometry import boxes_lidar_to_camera, boxes_to_corners
+
+from .calib import IMAGE_SIZE
+from .lidar import Scan
+from .primitives import PrimitiveSet
+from .scene import Scene
+
+NEAR_PLANE = 0.1  # m, rect z of the camera's near clipping plane
+OCC_PARTLY, OCC_LARGELY = 0.10, 0.50  # occluded-fraction bounds of levels 0 / 1
+LABEL_MAX_DEPTH = 70.0  # m; farther targets in view become DontCare
+DECIMALS = 2
+# KITTI difficulty (spec §2): min 2D height (px, strictly greater), max occlusion, max truncation.
+DIFFICULTY = ((40.0, 0, 0.15), (25.0, 1, 0.30), (25.0, 2, 0.50))
+_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
+                   [0, 4], [1, 5], [2, 6], [3, 7]])
+
+
+@dataclass
+class Visibility:
+    """Per target object (T,): would-be hits, unoccluded hits, returned points,
+    occluded fraction and KITTI occlusion level."""
+
+    would_be: np.ndarray
+    visible: np.ndarray
+    points: np.ndarray
+    occluded_fraction: np.ndarray
+    level: np.ndarray
+
+
+def visibility(scan: Scan, prims: PrimitiveSet, owners: np.ndarray, num_rays: int) -> Visibility:
+    """Occlusion statistics of the scene objects ``owners`` (T,) (see the module docstring)."""
+    n_obj = int(prims.owner.max()) + 1 if len(prims) else 0
+    slot = np.full(max(n_obj, 1), -1, np.int64)
+    slot[owners] = np.arange(owners.size)
+    T = owners.size
+    hit_slot = slot[prims.owner[scan.hit_prim]] if scan.hit_prim.size else np.zeros(0, np.int64)
+    m = hit_slot >= 0
+    keys = np.unique(hit_slot[m] * num_rays + scan.hit_ray[m])
+    would_be = np.bincount(keys // num_rays, minlength=T)[:T]
+    w = scan.winner
+    win_slot = slot[prims.owner[w[w >= 0]]]
+    visible = np.bincount(win_slot[win_slot >= 0], minlength=T)[:T]
+    pp = scan.point_prim
+    pt_slot = slot[prims.owner[pp[pp >= 0]]]
+    points = np.bincount(pt_slot[pt_slot >= 0], minlength=T)[:T]
+    frac = np.where(would_be > 0, 1.0 - visible / np.maximum(would_be, 1), 1.0)
+    level = np.where(frac < OCC_PARTLY, 0, np.where(frac < OCC_LARGELY, 1, 2))
+    return Visibility(would_be, visible, points, frac, level)
+
+
+def project_boxes(boxes: np.ndarray, calib: Calibration, image_size=IMAGE_SIZE):
+    """2D boxes of LiDAR boxes (M,7): ``(unclipped (M,4), clipped (M,4), truncation (M,),
+    in_view (M,) bool)`` (see the module docstring for the near-plane handling)."""
+    M = boxes.shape[0]
+    if M == 0:
+        z4 = np.zeros((0, 4))
+        return z4, z4, np.zeros(0), np.zeros(0, bool)
+    corners = boxes_to_corners(torch.as_tensor(boxes, dtype=torch.float64)).numpy()  # (M,8,3)
+    rect = calib.lidar_to_rect(corners.reshape(-1, 3)).reshape(M, 8, 3)
+    a, b = rect[:, _EDGES[:, 0]], rect[:, _EDGES[:, 1]]  # (M,12,3)
+    za, zb = a[..., 2] - NEAR_PLANE, b[..., 2] - NEAR_PLANE
+    crossing = (za * zb) < 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(crossing, za / (za - zb), 0.0)
+    cut = a + s[..., None] * (b - a)  # (M,12,3) points on the near plane
+    cand = np.concatenate([rect, cut], axis=1)  # (M,20,3)
+    valid = np.concatenate([rect[..., 2] >= NEAR_PLANE, crossing], axis=1)
+    cand = np.where(valid[..., None], cand, np.array([0.0, 0.0, 1.0]))
+    uv, _ = calib.rect_to_image(cand.reshape(-1, 3))
+    uv = uv.reshape(M, 20, 2)
+    big = np.inf
+    lo = np.where(valid[..., None], uv, big).min(axis=1)
+    hi = np.where(valid[..., None], uv, -big).max(axis=1)
+    unclipped = np.concatenate([lo, hi], axis=1)
+    h, w = image_size
+    clipped = unclipped.copy()
+    clipped[:, 0::2] = np.clip(clipped[:, 0::2], 0, w - 1)
+    clipped[:, 1::2] = np.clip(clipped[:, 1::2], 0, h - 1)
+    any_valid = valid.any(axis=1)
+    cw, ch = clipped[:, 2] - clipped[:, 0], clipped[:, 3] - clipped[:, 1]
+    in_view = any_valid & (cw > 0) & (ch > 0)
+    area_u = np.where(in_view, (unclipped[:, 2] - unclipped[:, 0]) * (unclipped[:, 3] - unclipped[:, 1]), 1)
+    trunc = np.where(in_view, 1.0 - (cw * ch) / np.maximum(area_u, 1e-12), 1.0)
+    return unclipped, clipped, np.clip(trunc, 0.0, 1.0), in_view
+
+
+def difficulty(obj: KittiObject) -> int:
+    """KITTI difficulty of a GT label: 0 easy, 1 moderate, 2 hard, -1 none (spec §2)."""
+    for level, (min_h, max_occ, max_trunc) in enumerate(DIFFICULTY):
+        if obj.height_px > min_h and obj.occluded <= max_occ and obj.truncated <= max_trunc:
+            return level
+    return -1
+
+
+@dataclass
+class FrameLabels:
+    """Labels of a frame. ``objects``: KITTI objects (labelled targets, then DontCare);
+    for the M labelled targets (the first M objects): ``boxes`` (M,7) exact LiDAR label
+    boxes, ``scene_index`` (M,), ``num_points`` (M,), ``occluded_fraction`` (M,)."""
+
+    objects: list[KittiObject]
+    boxes: np.ndarray
+    scene_index: np.ndarray
+    num_points: np.ndarray
+    occluded_fraction: np.ndarray
+
+
+def make_labels(scene: Scene, scan: Scan, prims: PrimitiveSet, calib: Calibration,
+                num_rays: int, image_size=IMAGE_SIZE, min_visible_rays: int = 1) -> FrameLabels:
+    """KITTI labels of a simulated frame (rules in the module docstring)."""
+    owners = scene.target_indices()
+    boxes = np.array([scene.objects[i].box for i in owners]).reshape(-1, 7)
+    vis = visibility(scan, prims, owners, num_rays)
+    _, bbox, trunc, in_view = project_boxes(boxes, calib, image_size)
+    cam = boxes_lidar_to_camera(torch.as_tensor(boxes, dtype=torch.float64), calib).numpy()
+    loc, ry = cam[:, 0:3], cam[:, 6]
+    alpha = ry - np.arctan2(loc[:, 0], loc[:, 2])
+    alpha = alpha - 2 * np.pi * np.floor(alpha / (2 * np.pi) + 0.5)
+    seen = vis.visible >= max(min_visible_rays, 0)
+    labelled = in_view & (loc[:, 2] <= LABEL_MAX_DEPTH) & seen
+    dontcare = in_view & (loc[:, 2] > LABEL_MAX_DEPTH) & (vis.visible > 0)
+    r = lambda x: float(np.round(x, DECIMALS))  # noqa: E731
+    objects = []
+    for k in np.nonzero(labelled)[0]:
+        objects.append(KittiObject(
+            type=scene.objects[owners[k]].name, truncated=r(trunc[k]), occluded=int(vis.level[k]),
+            alpha=r(alpha[k]), bbox=np.round(bbox[k], DECIMALS),
+            dimensions=np.round(cam[k, [4, 5, 3]], DECIMALS), location=np.round(loc[k], DECIMALS),
+            rotation_y=r(ry[k])))
+    for k in np.nonzero(dontcare)[0]:
+        objects.append(KittiObject(type="DontCare", truncated=-1.0, occluded=-1,
+                                   bbox=np.round(bbox[k], DECIMALS)))
+    return FrameLabels(objects, boxes[labelled], owners[labelled], vis.points[labelled],
+                       vis.occluded_fraction[labelled])

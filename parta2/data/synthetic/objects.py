@@ -1,0 +1,274 @@
+"""Objects of the simulated world, built from primitives.
+
+A ``Template`` is an object in its own frame: origin on the ground below its
+centre, x along its heading (forward), y to its left, z up. Target classes
+(Car, Van, Truck, Pedestrian, Cyclist) take their *label* dimensions
+(l along x, w along y, h) from KITTI's class statistics and fill them with
+primitives shaped like the class; the label box is the tight axis-aligned box
+around the primitives, enlarged by ``LABEL_MARGIN`` on the sides and the top
+(not the bottom, which rests on the ground), so the 2 cm range noise of the
+sensor keeps the object's points inside its box (``LABEL_MARGIN`` = 2.5
+sigma; a KITTI annotator's box is not tighter than the point spread either).
+
+Size statistics (m): KITTI training-set means +- std, clipped to the ranges
+of the brief: Car l 3.88+-0.43 [3.2, 4.7], w 1.63+-0.10 [1.4, 1.9],
+h 1.53+-0.14 [1.3, 1.7]; Pedestrian l 0.84+-0.23 [0.5, 1.0],
+w 0.66+-0.14 [0.4, 0.8], h 1.76+-0.11 [1.5, 1.9]; Cyclist l 1.76+-0.18
+[1.5, 1.9], w 0.60+-0.12 [0.5, 0.8], h 1.74+-0.10 [1.6, 1.9]; Van
+l 5.08+-0.46, w 1.90+-0.10, h 2.21+-0.17; Truck l 10.1+-2.6, w 2.58+-0.16,
+h 3.25+-0.42 (clipped to plausible ranges below).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .primitives import BOX, CYL_Y, CYL_Z, ELLIPSOID
+
+LABEL_MARGIN = 0.05  # m added to each side and the top of the tight box (2.5 x range noise)
+TARGET_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
+
+# (mean, std, lo, hi) for l, w, h.
+SIZE_STATS = {
+    "Car": ((3.88, 0.43, 3.2, 4.7), (1.63, 0.10, 1.4, 1.9), (1.53, 0.14, 1.3, 1.7)),
+    "Pedestrian": ((0.84, 0.23, 0.5, 1.0), (0.66, 0.14, 0.4, 0.8), (1.76, 0.11, 1.5, 1.9)),
+    "Cyclist": ((1.76, 0.18, 1.5, 1.9), (0.60, 0.12, 0.5, 0.8), (1.74, 0.10, 1.6, 1.9)),
+    "Van": ((5.08, 0.46, 4.3, 6.0), (1.90, 0.10, 1.75, 2.15), (2.21, 0.17, 1.9, 2.6)),
+    "Truck": ((10.1, 2.6, 6.5, 13.0), (2.58, 0.16, 2.3, 2.8), (3.25, 0.42, 2.7, 3.9)),
+}
+
+
+@dataclass(eq=False)
+class Template:
+    """An object in its own frame.
+
+    ``kind`` (k,), ``center`` (k,3), ``half`` (k,3), ``reflectivity`` (k,),
+    ``dropout`` (k,): its k primitives (see ``primitives``; all aligned with
+    the object's axes). ``box_center`` (3,) and ``box_size`` (3,) (l, w, h):
+    the label box in the object frame; ``name`` the class or clutter type.
+    """
+
+    name: str
+    kind: np.ndarray
+    center: np.ndarray
+    half: np.ndarray
+    reflectivity: np.ndarray
+    dropout: np.ndarray
+    box_center: np.ndarray
+    box_size: np.ndarray
+
+    @property
+    def target(self) -> bool:
+        return self.name in TARGET_CLASSES
+
+    def footprints(self) -> tuple[np.ndarray, np.ndarray]:
+        """Collision shapes in the object frame: ``(rects (F,4) [x, y, dx, dy], z (F,2))``.
+
+        A target is its label box; clutter is the bounding box of each primitive,
+        so one may walk under a tree's crown but not through its trunk.
+        """
+        if self.target:
+            c, s = self.box_center, self.box_size
+            return (np.array([[c[0], c[1], s[0], s[1]]]),
+                    np.array([[c[2] - s[2] / 2, c[2] + s[2] / 2]]))
+        rects = np.concatenate([self.center[:, :2], 2 * self.half[:, :2]], axis=1)
+        z = np.stack([self.center[:, 2] - self.half[:, 2], self.center[:, 2] + self.half[:, 2]], 1)
+        return rects, z
+
+
+class _Builder:
+    def __init__(self, name: str):
+        self.name = name
+        self.rows: list[tuple[int, tuple, tuple, float, float]] = []
+
+    def box(self, lo, hi, refl, drop=0.0):
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        self.rows.append((BOX, tuple((lo + hi) / 2), tuple((hi - lo) / 2), refl, drop))
+
+    def add(self, kind, center, half, refl, drop=0.0):
+        self.rows.append((kind, tuple(center), tuple(half), refl, drop))
+
+    def build(self, margin: float) -> Template:
+        kind = np.array([r[0] for r in self.rows], np.int8)
+        center = np.array([r[1] for r in self.rows], float)
+        half = np.array([r[2] for r in self.rows], float)
+        lo = (center - half).min(axis=0)
+        hi = (center + half).max(axis=0)
+        lo = lo - np.array([margin, margin, 0.0])
+        hi = hi + margin
+        return Template(self.name, kind, center, half,
+                        np.array([r[3] for r in self.rows]), np.array([r[4] for r in self.rows]),
+                        (lo + hi) / 2, hi - lo)
+
+
+def sample_size(name: str, rng: np.random.Generator) -> tuple[float, float, float]:
+    """Label dimensions (l, w, h) of a class from its KITTI statistics (clipped normal)."""
+    return tuple(float(np.clip(rng.normal(m, s), lo, hi)) for m, s, lo, hi in SIZE_STATS[name])
+
+
+def _paint(rng):
+    # Car paint: many dark and grey cars, some white/silver (bright) ones.
+    return float(rng.choice([0.08, 0.15, 0.25, 0.4, 0.6], p=[0.2, 0.25, 0.25, 0.15, 0.15]))
+
+
+def car(rng: np.random.Generator, size=None, name: str = "Car") -> Template:
+    """Body, glass cabin with a roof, four wheels (Car; also the base of Van)."""
+    l, w, h = size or sample_size(name, rng)
+    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN
+    b = _Builder(name)
+    paint = _paint(rng)
+    rw = float(min(rng.uniform(0.29, 0.35), 0.24 * H))
+    overhang = float(rng.uniform(0.55, 0.8)) + rw
+    belt = H * float(rng.uniform(0.52, 0.6))
+    for sx in (1, -1):
+        for sy in (1, -1):
+            b.add(CYL_Y, (sx * (L / 2 - overhang), sy * (W / 2 - 0.11), rw), (rw, 0.1, rw), 0.05)
+    b.box((-L / 2, -W / 2, 0.55 * rw), (L / 2, W / 2, belt), paint)
+    cab_len = L * float(rng.uniform(0.45, 0.58))
+    cab_x = -L * float(rng.uniform(0.0, 0.08))
+    inset = float(rng.uniform(0.06, 0.12))
+    roof = 0.05
+    b.box((cab_x - cab_len / 2, -W / 2 + inset, belt), (cab_x + cab_len / 2, W / 2 - inset, H - roof),
+          0.08, drop=0.4)
+    b.box((cab_x - cab_len / 2 + 0.1, -W / 2 + inset + 0.05, H - roof),
+          (cab_x + cab_len / 2 - 0.1, W / 2 - inset - 0.05, H), paint)
+    return b.build(LABEL_MARGIN)
+
+
+def van(rng: np.random.Generator, size=None) -> Template:
+    """Lower body, tall box behind a short bonnet, four wheels."""
+    l, w, h = size or sample_size("Van", rng)
+    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN
+    b = _Builder("Van")
+    paint = float(rng.choice([0.2, 0.5, 0.7]))
+    rw = 0.34
+    for sx in (1, -1):
+        for sy in (1, -1):
+            b.add(CYL_Y, (sx * (L / 2 - 0.9), sy * (W / 2 - 0.12), rw), (rw, 0.11, rw), 0.05)
+    belt = 0.45 * H
+    b.box((-L / 2, -W / 2, 0.5 * rw), (L / 2, W / 2, belt), paint)
+    bonnet = float(rng.uniform(0.5, 0.9))
+    b.box((-L / 2, -W / 2, belt), (L / 2 - bonnet - 0.5, W / 2, H), paint)
+    b.box((L / 2 - bonnet - 0.5, -W / 2 + 0.05, belt), (L / 2 - bonnet, W / 2 - 0.05, H - 0.1),
+          0.08, drop=0.4)
+    return b.build(LABEL_MARGIN)
+
+
+def truck(rng: np.random.Generator, size=None) -> Template:
+    """Cab, cargo box, chassis, three axles."""
+    l, w, h = size or sample_size("Truck", rng)
+    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN
+    b = _Builder("Truck")
+    rw = 0.5
+    for x in (L / 2 - 1.3, -L / 2 + 1.2, -L / 2 + 2.5):
+        for sy in (1, -1):
+            b.add(CYL_Y, (x, sy * (W / 2 - 0.2), rw), (rw, 0.18, rw), 0.05)
+    cab = float(rng.uniform(1.9, 2.4))
+    b.box((L / 2 - cab, -W / 2, 0.6), (L / 2, W / 2, 0.82 * H), float(rng.choice([0.3, 0.6])))
+    b.box((-L / 2, -W / 2 + 0.3, 0.55), (L / 2 - cab, W / 2 - 0.3, 1.0), 0.1)
+    b.box((-L / 2, -W / 2, 1.0), (L / 2 - cab - 0.25, W / 2, H), float(rng.uniform(0.3, 0.7)))
+    return b.build(LABEL_MARGIN)
+
+
+def pedestrian(rng: np.random.Generator, size=None) -> Template:
+    """Two legs (mid-stride), two arms (swinging), torso, head."""
+    l, w, h = size or sample_size("Pedestrian", rng)
+    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN
+    b = _Builder("Pedestrian")
+    cloth_lo = float(rng.uniform(0.08, 0.4))
+    cloth_hi = float(rng.uniform(0.1, 0.5))
+    r_leg, r_arm = 0.075, 0.045
+    hip = 0.48 * H
+    stride = (L / 2 - r_leg) * float(rng.uniform(0.4, 1.0))
+    for s in (1, -1):
+        b.add(CYL_Z, (s * stride, s * 0.09, hip / 2), (r_leg, r_leg, hip / 2), cloth_lo)
+    sh = 0.81 * H
+    arm_top, arm_bot = sh, 0.47 * H
+    arm_y = max(W / 2 - r_arm, 0.17)
+    for s in (1, -1):
+        b.add(CYL_Z, (-s * (L / 2 - r_arm), s * arm_y, (arm_top + arm_bot) / 2),
+              (r_arm, r_arm, (arm_top - arm_bot) / 2), cloth_hi)
+    torso_y = max(min(0.2, arm_y - r_arm), 0.12)
+    b.add(ELLIPSOID, (0.0, 0.0, (hip + sh) / 2 + 0.02), (0.14, torso_y, (sh - hip) / 2 + 0.06),
+          cloth_hi)
+    b.add(ELLIPSOID, (0.02, 0.0, H - 0.115), (0.1, 0.085, 0.115), 0.3)
+    return b.build(LABEL_MARGIN)
+
+
+def cyclist(rng: np.random.Generator, size=None) -> Template:
+    """Bicycle (two thin wheels, frame, handlebar) and rider (legs, torso, arms, head)."""
+    l, w, h = size or sample_size("Cyclist", rng)
+    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN
+    b = _Builder("Cyclist")
+    r = min(0.34, L / 4.4)
+    for s in (1, -1):
+        b.add(CYL_Y, (s * (L / 2 - r), 0.0, r), (r, 0.025, r), 0.1)
+    axle = L / 2 - r
+    b.box((-axle, -0.03, r - 0.05), (axle, 0.03, r + 0.3), 0.3)  # frame
+    bar_x = axle - 0.12
+    bar_z = 0.58 * H
+    b.box((bar_x - 0.03, -W / 2, bar_z - 0.02), (bar_x + 0.03, W / 2, bar_z + 0.02), 0.2)
+    cloth = float(rng.uniform(0.1, 0.5))
+    seat_x = -0.2
+    saddle = 0.5 * H
+    b.box((seat_x - 0.1, -0.16, r - 0.05), (seat_x + 0.25, 0.16, saddle), cloth)  # legs
+    sh = 0.82 * H
+    b.add(ELLIPSOID, (seat_x + 0.18, 0.0, (saddle + sh) / 2 + 0.03), (0.26, 0.18, (sh - saddle) / 2 + 0.06),
+          cloth)
+    for s in (1, -1):  # arms from the shoulders to the handlebar
+        b.box((seat_x + 0.25, s * (W / 2 - 0.09) - 0.04, bar_z), (bar_x, s * (W / 2 - 0.09) + 0.04, sh),
+              cloth)
+    b.add(ELLIPSOID, (seat_x + 0.33, 0.0, H - 0.115), (0.11, 0.09, 0.115), 0.3)
+    return b.build(LABEL_MARGIN)
+
+
+# --- clutter: not a target class --------------------------------------------------------
+def building(length: float, depth: float, height: float, refl: float) -> Template:
+    b = _Builder("Building")
+    b.box((-length / 2, -depth / 2, 0.0), (length / 2, depth / 2, height), refl)
+    return b.build(0.0)
+
+
+def wall(length: float, thickness: float, height: float, refl: float) -> Template:
+    b = _Builder("Wall")
+    b.box((-length / 2, -thickness / 2, 0.0), (length / 2, thickness / 2, height), refl)
+    return b.build(0.0)
+
+
+def pole(rng: np.random.Generator) -> Template:
+    """A street lamp (tall pole with a lamp head) or a sign post (short pole with a plate)."""
+    b = _Builder("Pole")
+    if rng.random() < 0.6:
+        hgt, r = float(rng.uniform(5.0, 9.0)), float(rng.uniform(0.08, 0.14))
+        b.add(CYL_Z, (0, 0, hgt / 2), (r, r, hgt / 2), 0.35)
+        b.box((-0.2, -0.2, hgt), (1.2, 0.2, hgt + 0.2), 0.4)
+    else:
+        hgt, r = float(rng.uniform(2.2, 3.0)), 0.04
+        b.add(CYL_Z, (0, 0, hgt / 2), (r, r, hgt / 2), 0.35)
+        b.box((-0.02, -0.35, hgt - 0.7), (0.02, 0.35, hgt), 0.9)  # retro-reflective sign
+    return b.build(0.0)
+
+
+def tree(rng: np.random.Generator) -> Template:
+    b = _Builder("Tree")
+    r = float(rng.uniform(0.12, 0.3))
+    trunk = float(rng.uniform(2.2, 4.0))
+    b.add(CYL_Z, (0, 0, trunk / 2), (r, r, trunk / 2), 0.25)
+    crx = float(rng.uniform(1.2, 2.4))
+    crz = float(rng.uniform(1.2, 2.5))
+    b.add(ELLIPSOID, (0, 0, trunk + 0.7 * crz), (crx, crx * float(rng.uniform(0.85, 1.0)), crz),
+          0.35, drop=0.35)
+    return b.build(0.0)
+
+
+def bush(rng: np.random.Generator) -> Template:
+    b = _Builder("Bush")
+    rx, ry, rz = (float(rng.uniform(0.4, 1.4)), float(rng.uniform(0.4, 1.0)),
+                  float(rng.uniform(0.3, 0.8)))
+    b.add(ELLIPSOID, (0, 0, rz * 0.8), (rx, ry, rz), 0.35, drop=0.2)
+    return b.build(0.0)
+
+
+BUILDERS = {"Car": car, "Van": van, "Truck": truck, "Pedestrian": pedestrian, "Cyclist": cyclist}

@@ -1,0 +1,102 @@
+"""One simulated frame in memory: scene -> LiDAR sweep -> KITTI labels.
+
+``simulate_frame(seed, index)`` draws a random street scene and scans it;
+``simulate_scene(scene, seed)`` scans a scene built by hand (tests place
+objects with ``Scene.add``). A frame's randomness comes from one generator
+seeded by ``(seed, index)`` alone, so frames are independent of each other and
+of how many are generated, and the same arguments give the same bytes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from parta2.data.kitti import Calibration, KittiObject
+
+from .calib import IMAGE_SIZE, kitti_calibration
+from .labels import FrameLabels, make_labels
+from .layout import random_scene
+from .lidar import Lidar, LidarConfig, Scan
+from .scene import Scene
+
+_FRAME_STREAM = 0x5EED  # distinguishes frame generators from other streams of one seed
+
+
+@dataclass
+class SimFrame:
+    """A simulated frame.
+
+    Attributes:
+        points: (N,4) float32 x, y, z, intensity (LiDAR frame, full 360 deg sweep).
+        objects: KITTI labels (labelled targets first, then DontCare), exactly
+            what the label file holds.
+        calib: the frame's calibration (KITTI 2011_09_26).
+        boxes: (M,7) float64 exact LiDAR label boxes of the first M ``objects``
+            (DESIGN §2 convention); the file's labels are these rounded to 1 cm.
+        num_points: (M,) returned points on each labelled object.
+        occluded_fraction: (M,) share of its would-be rays blocked by other objects.
+        point_owner: (N,) index into ``scene.objects`` of the object each point
+            hit, -1 for the ground.
+        scene: the world that was scanned; ``scan``: the raw sweep.
+    """
+
+    points: np.ndarray
+    objects: list[KittiObject]
+    calib: Calibration
+    boxes: np.ndarray
+    num_points: np.ndarray
+    occluded_fraction: np.ndarray
+    scene_index: np.ndarray
+    point_owner: np.ndarray
+    scene: Scene
+    scan: Scan
+    image_size: tuple[int, int] = IMAGE_SIZE
+
+    @property
+    def labelled(self) -> list[KittiObject]:
+        """The labels that are not DontCare (aligned with ``boxes``)."""
+        return self.objects[: self.boxes.shape[0]]
+
+
+@lru_cache(maxsize=4)
+def _lidar(config: LidarConfig) -> Lidar:
+    return Lidar(config)
+
+
+def frame_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator of frame ``index`` of a dataset with ``seed`` (both >= 0)."""
+    if seed < 0 or index < 0:
+        raise ValueError(f"seed and index must be >= 0, got seed={seed}, index={index}")
+    return np.random.default_rng(np.random.SeedSequence([_FRAME_STREAM, seed, index]))
+
+
+def simulate_scene(scene: Scene, seed: int | np.random.Generator = 0, beams: int = 64,
+                   lidar: LidarConfig | None = None, min_visible_rays: int = 1) -> SimFrame:
+    """Scan ``scene`` and label it. ``seed`` (or a generator) drives the sensor noise;
+    targets reached by fewer than ``min_visible_rays`` unoccluded rays get no label
+    (0: label hidden objects too; see ``labels``)."""
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    config = lidar or LidarConfig(beams=beams)
+    sensor = _lidar(config)
+    prims = scene.primitives()
+    scan = sensor.scan(prims, scene.ground, rng)
+    calib = kitti_calibration()
+    labels: FrameLabels = make_labels(scene, scan, prims, calib, sensor.num_rays,
+                                      min_visible_rays=min_visible_rays)
+    pp = scan.point_prim
+    owner = np.where(pp >= 0, prims.owner[np.maximum(pp, 0)] if len(prims) else -1, -1)
+    return SimFrame(points=scan.points, objects=labels.objects, calib=calib, boxes=labels.boxes,
+                    num_points=labels.num_points, occluded_fraction=labels.occluded_fraction,
+                    scene_index=labels.scene_index, point_owner=owner.astype(np.int64),
+                    scene=scene, scan=scan)
+
+
+def simulate_frame(seed: int = 0, index: int = 0, beams: int = 64,
+                   lidar: LidarConfig | None = None) -> SimFrame:
+    """Frame ``index`` of the dataset with ``seed``: a random street scene, scanned."""
+    rng = frame_rng(seed, index)
+    scene = random_scene(rng)
+    return simulate_scene(scene, rng, beams=beams, lidar=lidar)

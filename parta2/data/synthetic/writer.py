@@ -1,0 +1,133 @@
+"""Write simulated frames as a KITTI-layout dataset.
+
+Layout (DESIGN §7)::
+
+    OUT/training/velodyne/NNNNNN.bin   (N,4) float32 full 360 deg sweep
+    OUT/training/label_2/NNNNNN.txt    KITTI labels (2 decimals), DontCare last
+    OUT/training/calib/NNNNNN.txt      KITTI 2011_09_26 calibration
+    OUT/training/image_2/NNNNNN.png    optional: the sweep projected into camera 2
+    OUT/ImageSets/train.txt, val.txt   frame ids (a seeded random split)
+
+Output bytes depend only on (seed, frame count, val_fraction, beams, images):
+each frame is simulated from its own ``(seed, index)`` generator, the split
+from its own stream, and the PNG encoder is deterministic (no timestamps).
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from parta2.data.kitti import write_calib, write_label, write_split, write_velodyne
+from parta2.errors import ConfigError
+
+from .simulate import SimFrame, simulate_frame
+
+_SPLIT_STREAM = 0x5B17
+IMAGE_MIN_DEPTH = 0.5  # m; points nearer the camera are not drawn
+IMAGE_MAX_DEPTH = 80.0  # m; the end of the colour map
+
+
+def split_ids(frames: int, val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """Train and val frame ids: ``round(val_fraction * frames)`` random frames in val
+    (at least one in each split when 0 < val_fraction < 1 and frames >= 2), sorted."""
+    n_val = int(round(val_fraction * frames))
+    if 0.0 < val_fraction < 1.0 and frames >= 2:
+        n_val = min(max(n_val, 1), frames - 1)
+    rng = np.random.default_rng(np.random.SeedSequence([_SPLIT_STREAM, seed]))
+    perm = rng.permutation(frames)
+    val = np.sort(perm[:n_val])
+    train = np.sort(perm[n_val:])
+    return [f"{i:06d}" for i in train], [f"{i:06d}" for i in val]
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    """Encode an (H,W,3) uint8 image as PNG (8-bit RGB, no metadata, deterministic)."""
+    h, w, _ = rgb.shape
+    raw = np.concatenate([np.zeros((h, 1), np.uint8), rgb.reshape(h, w * 3)], axis=1)
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(
+            ">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr)
+            + chunk(b"IDAT", zlib.compress(raw.tobytes(), 6)) + chunk(b"IEND", b""))
+
+
+def _colormap() -> np.ndarray:
+    import matplotlib
+
+    return (matplotlib.colormaps["turbo"](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
+
+
+def render_image(frame: SimFrame) -> np.ndarray:
+    """The sweep projected into camera 2: (H,W,3) uint8, colour = depth (near red,
+    far blue, ``turbo`` map over 0.5-80 m), 2 x 3 px per point, nearer points on top."""
+    h, w = frame.image_size
+    img = np.zeros((h, w, 3), np.uint8)
+    pts = frame.points[frame.points[:, 0] > 0, :3].astype(np.float64)
+    uv, depth = frame.calib.lidar_to_image(pts)
+    keep = (depth > IMAGE_MIN_DEPTH) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (
+        uv[:, 1] < h)
+    uv, depth = uv[keep], depth[keep]
+    order = np.argsort(-depth, kind="stable")  # far first, near painted over
+    uv, depth = uv[order], depth[order]
+    lut = _colormap()
+    c = lut[255 - np.clip((depth - IMAGE_MIN_DEPTH) / (IMAGE_MAX_DEPTH - IMAGE_MIN_DEPTH) * 255,
+                          0, 255).astype(np.int64)]
+    u = uv[:, 0].astype(np.int64)
+    v = uv[:, 1].astype(np.int64)
+    for du in (0, 1):
+        for dv in (-1, 0, 1):
+            uu, vv = np.clip(u + du, 0, w - 1), np.clip(v + dv, 0, h - 1)
+            img[vv, uu] = c
+    return img
+
+
+def write_frame(root: Path, frame_id: str, frame: SimFrame, images: bool) -> None:
+    """Write one frame's velodyne, label, calib (and image) files under ``root/training``."""
+    split = root / "training"
+    write_velodyne(split / "velodyne" / f"{frame_id}.bin", frame.points)
+    write_label(split / "label_2" / f"{frame_id}.txt", frame.objects, precision=2)
+    write_calib(split / "calib" / f"{frame_id}.txt", frame.calib)
+    if images:
+        path = split / "image_2" / f"{frame_id}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(png_bytes(render_image(frame)))
+
+
+def generate_dataset(out: Path, frames: int, seed: int = 0, val_fraction: float = 0.5,
+                     beams: int = 64, images: bool = False, progress: bool = True) -> dict:
+    """Simulate ``frames`` frames and write them as a KITTI dataset under ``out``.
+
+    Returns a summary: frame count, total points, labelled objects per class.
+
+    Raises:
+        ConfigError: frames < 1, seed < 0, beams < 1 or val_fraction outside [0, 1].
+    """
+    if frames < 1:
+        raise ConfigError(f"synth: --frames must be >= 1, got {frames}")
+    if seed < 0:
+        raise ConfigError(f"synth: --seed must be >= 0, got {seed}")
+    if beams < 1:
+        raise ConfigError(f"synth: --beams must be >= 1, got {beams}")
+    if not 0.0 <= val_fraction <= 1.0:
+        raise ConfigError(f"synth: --val-fraction must be in [0, 1], got {val_fraction}")
+    from tqdm import tqdm
+
+    root = Path(out)
+    train, val = split_ids(frames, val_fraction, seed)
+    summary = {"frames": frames, "points": 0, "objects": {}}
+    for index in tqdm(range(frames), desc="synth", unit="frame", disable=not progress):
+        frame = simulate_frame(seed, index, beams=beams)
+        write_frame(root, f"{index:06d}", frame, images)
+        summary["points"] += int(frame.points.shape[0])
+        for obj in frame.objects:
+            summary["objects"][obj.type] = summary["objects"].get(obj.type, 0) + 1
+    write_split(root / "ImageSets" / "train.txt", train)
+    write_split(root / "ImageSets" / "val.txt", val)
+    return summary

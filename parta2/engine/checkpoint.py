@@ -1,0 +1,275 @@
+"""Checkpoints: one file per snapshot, written atomically, validated on load.
+
+A checkpoint is a ``torch.save`` d dict (loadable with ``weights_only=True``:
+only tensors and plain Python containers inside)::
+
+    format        "parta2-checkpoint"
+    version       CHECKPOINT_VERSION (int)
+    parta2_version
+    config        the resolved run config as plain data (engine.config.Config)
+    class_names   list[str]; label k is class_names[k - 1]
+    model         model state_dict (DDP wrapper stripped)
+    optimizer / scheduler / scaler   their state_dicts, or None
+    progress      {"epoch", "batch_in_epoch", "step", "best_value", "world_size"}:
+                  ``epoch`` is the epoch in progress (0-based), ``batch_in_epoch``
+                  the batches of it already consumed, ``step`` the global step
+    rng           per-rank RNG states: list (index = rank) of
+                  {"python", "numpy", "torch", "cuda"}
+    metrics       the latest evaluation metrics (flat dict) or {}
+    digest        BLAKE2b of everything above (tensor bytes included): torch's zip
+                  reader does not check CRCs, so a flipped byte in tensor data would
+                  otherwise load silently
+
+The data order and the augmentation randomness are functions of
+``(seed, epoch, sample index)`` (see ``engine.sampler``), so ``progress``
+*is* the data-loader state. Writes go to a temporary file in the same folder,
+which is flushed and fsync'ed, then ``os.replace`` d over the target and the
+folder fsync'ed: a crash at any moment leaves either the old or the new file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import random
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from parta2 import __version__
+from parta2.errors import CheckpointError
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "atomic_save",
+    "atomic_copy",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_model_state",
+    "capture_rng_state",
+    "restore_rng_state",
+    "unwrap_model",
+    "payload_digest",
+]
+
+CHECKPOINT_FORMAT = "parta2-checkpoint"
+CHECKPOINT_VERSION = 1
+_REQUIRED_KEYS = ("format", "version", "config", "class_names", "model")
+
+
+def unwrap_model(model: nn.Module) -> nn.Module:
+    """The module inside a DistributedDataParallel / DataParallel wrapper (or ``model``)."""
+    return getattr(model, "module", model)
+
+
+def _fsync_dir(folder: Path) -> None:
+    if os.name == "nt":  # directories cannot be opened for fsync on Windows
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: Path, write) -> None:
+    """Run ``write(fileobj)`` into a temp file beside ``path``, fsync, rename over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+
+
+def atomic_save(obj: Any, path: str | Path) -> None:
+    """``torch.save(obj, path)``, atomically (temp file + fsync + rename + dir fsync)."""
+    _atomic_write(Path(path), lambda f: torch.save(obj, f))
+
+
+def atomic_copy(src: str | Path, dst: str | Path) -> None:
+    """Copy a file atomically (e.g. ``last.pt`` -> ``best.pt``)."""
+    with open(src, "rb") as fin:
+        _atomic_write(Path(dst), lambda f: shutil.copyfileobj(fin, f, 1 << 20))
+
+
+# --------------------------------------------------------------------------- RNG
+
+
+def capture_rng_state() -> dict:
+    """The process's RNG states (python, numpy, torch CPU, torch CUDA) as plain data + tensors."""
+    py = random.getstate()
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {
+        "python": [py[0], list(py[1]), py[2]],
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else [],
+    }
+    return state
+
+
+def restore_rng_state(state: dict) -> None:
+    """Inverse of :func:`capture_rng_state`."""
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    n = state["numpy"]
+    np.random.set_state(
+        (n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+         n["cached_gaussian"])
+    )
+    torch.set_rng_state(state["torch"])
+    cuda = state.get("cuda") or []
+    if cuda and torch.cuda.is_available():
+        if len(cuda) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(cuda)
+        else:  # fewer/more GPUs than when saved: restore what matches
+            for i, s in enumerate(cuda[: torch.cuda.device_count()]):
+                torch.cuda.set_rng_state(s, i)
+
+
+# --------------------------------------------------------------------------- save / load
+
+
+def _digest_update(h, obj: Any) -> None:
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif isinstance(obj, dict):
+        h.update(b"D%d" % len(obj))
+        for k in sorted(obj, key=repr):
+            h.update(repr(k).encode())
+            _digest_update(h, obj[k])
+    elif isinstance(obj, (list, tuple)):
+        h.update(b"L%d" % len(obj))
+        for v in obj:
+            _digest_update(h, v)
+    else:
+        h.update(repr(obj).encode())
+
+
+def payload_digest(payload: dict) -> str:
+    """Hex BLAKE2b of a checkpoint payload (its ``digest`` entry excluded)."""
+    h = hashlib.blake2b(digest_size=16)
+    _digest_update(h, {k: v for k, v in payload.items() if k != "digest"})
+    return h.hexdigest()
+
+
+def save_checkpoint(
+    path: str | Path,
+    *,
+    model: nn.Module,
+    config: dict,
+    class_names: list[str],
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler: Any = None,
+    scaler: Any = None,
+    progress: dict | None = None,
+    rng: list[dict] | None = None,
+    metrics: dict | None = None,
+) -> None:
+    """Write a checkpoint atomically (see the module docstring for its contents).
+
+    Args:
+        model: the model (a DDP wrapper is unwrapped).
+        config: the resolved run config as plain data (``config_to_dict(cfg)``).
+        rng: per-rank RNG states (index = rank); default: this process's only.
+    """
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "parta2_version": __version__,
+        "config": config,
+        "class_names": list(class_names),
+        "model": unwrap_model(model).state_dict(),
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None,
+        "scaler": scaler.state_dict() if scaler is not None else None,
+        "progress": dict(progress or {}),
+        "rng": rng if rng is not None else [capture_rng_state()],
+        "metrics": dict(metrics or {}),
+    }
+    payload["digest"] = payload_digest(payload)
+    atomic_save(payload, path)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """Read and validate a checkpoint.
+
+    Raises:
+        CheckpointError: the file is missing, truncated or corrupt (unreadable
+            archive, failed CRC), not a parta2 checkpoint, or of a newer format.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises RuntimeError/UnpicklingError/EOFError/...
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(
+            f"{path}: cannot read the checkpoint (truncated or corrupt file?): {first}"
+        ) from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a parta2 checkpoint")
+    missing = [k for k in _REQUIRED_KEYS if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks {', '.join(missing)}")
+    if not isinstance(ckpt["version"], int) or ckpt["version"] > CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format version {ckpt['version']!r} is newer than this parta2 "
+            f"supports ({CHECKPOINT_VERSION}); upgrade parta2"
+        )
+    if "digest" in ckpt and ckpt["digest"] != payload_digest(ckpt):
+        raise CheckpointError(f"{path}: checkpoint is corrupt (content digest mismatch)")
+    return ckpt
+
+
+def load_model_state(model: nn.Module, ckpt: dict, source: str | Path = "checkpoint") -> None:
+    """Load ``ckpt["model"]`` into ``model`` strictly.
+
+    Raises:
+        CheckpointError: keys missing or unexpected, or tensor shapes differ —
+            the message lists (the first few of) them.
+    """
+    state = ckpt["model"]
+    target = unwrap_model(model)
+    own = target.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = [
+        f"{k} {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in sorted(set(own) & set(state))
+        if hasattr(state[k], "shape") and tuple(state[k].shape) != tuple(own[k].shape)
+    ]
+    if missing or unexpected or shapes:
+        parts = []
+        for name, items in (("missing", missing), ("unexpected", unexpected), ("shape", shapes)):
+            if items:
+                more = f" (+{len(items) - 3} more)" if len(items) > 3 else ""
+                parts.append(f"{name}: {', '.join(items[:3])}{more}")
+        raise CheckpointError(
+            f"{source}: the checkpoint does not match the model ({'; '.join(parts)})"
+        )
+    target.load_state_dict(state, strict=True)

@@ -1,0 +1,287 @@
+"""Run a model over a split: KITTI result files, the KITTI table, recall, part error.
+
+``parta2 evaluate --checkpoint CKPT --data DIR --split val --out OUT`` writes
+
+* ``OUT/data/NNNNNN.txt`` — one KITTI result file per frame (16 fields, score
+  last; an empty file for a frame without detections), the LiDAR boxes
+  converted to the camera frame with the frame's calibration
+  (``geometry.boxes_lidar_to_camera``), the 2D box the projected corners'
+  extent clipped to the image, ``alpha = rotation_y - atan2(y, x)`` wrapped to
+  [-pi, pi) (the observation angle; OpenPCDet's formula);
+* ``OUT/kitti_table.txt`` — the familiar AP table (R11 and R40, strict and
+  relaxed overlaps; ``parta2.eval.kitti``);
+* ``OUT/metrics.json`` — ``{"split", "num_frames", "kitti": <parta2.eval.kitti
+  result>, "recall": {class: <RecallAccumulator.result>}, "part_error":
+  {class: <PartErrorAccumulator.result>}, "seconds_per_frame", "flat": {name:
+  value}}``. ``flat`` names are ``Car/AP_R40/3d/moderate``,
+  ``Car@relaxed/AP_R11/bev/easy``, ``recall/Car/0.7/100``,
+  ``part_error/Car/mean`` — what training logs and ``train.best_metric`` picks from.
+
+Recall (paper Table 4) uses the class-agnostic stage-I proposals against the
+class's GT boxes of difficulty easy or moderate; the part error (Table 12)
+the stage-I points inside the class's GT boxes (``parta2.eval.recall``).
+Frames the dataset skipped as bad are left out of every number.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from parta2.errors import ConfigError
+from parta2.eval.recall import PartErrorAccumulator, RecallAccumulator
+from parta2.structures import Detections
+
+__all__ = [
+    "detections_to_kitti",
+    "evaluate_model",
+    "flatten_metrics",
+    "metric_names",
+    "select_metric",
+    "evaluate_from_args",
+]
+
+_DIFFS = ("easy", "moderate", "hard")
+
+
+def detections_to_kitti(det: Detections, calib, image_size: tuple[int, int]) -> list:
+    """One frame's LiDAR detections -> ``KittiObject`` s in the rectified camera frame.
+
+    Args:
+        det: (K, 7) LiDAR boxes, scores, labels 1..K (``det.names``).
+        calib: the frame's ``Calibration``.
+        image_size: ``(height, width)`` for clipping the 2D boxes.
+    Returns:
+        K objects (truncated/occluded -1, as detections have none).
+    """
+    from parta2.data.kitti import KittiObject
+    from parta2.geometry import boxes_lidar_to_camera, boxes_to_corners, limit_period
+
+    k = len(det)
+    if k == 0:
+        return []
+    boxes = det.boxes.detach().cpu().double()  # (K, 7) LiDAR
+    cam = boxes_lidar_to_camera(boxes, calib)  # (K, 7) x, y, z, l, h, w, ry
+    corners = calib.lidar_to_rect(boxes_to_corners(boxes).reshape(-1, 3)).reshape(k, 8, 3)
+    bbox = torch.as_tensor(calib.boxes_to_image(corners, image_size))  # (K, 4)
+    alpha = limit_period(cam[:, 6] - torch.atan2(boxes[:, 1], boxes[:, 0]))
+    scores = det.scores.detach().cpu().double().tolist()
+    names = det.label_names
+    cam, bbox, alpha = cam.numpy(), bbox.double().numpy(), alpha.tolist()
+    return [
+        KittiObject(type=names[i], truncated=-1.0, occluded=-1, alpha=alpha[i], bbox=bbox[i],
+                    dimensions=cam[i, [4, 5, 3]], location=cam[i, :3], rotation_y=float(cam[i, 6]),
+                    score=scores[i])
+        for i in range(k)
+    ]
+
+
+def metric_names(classes: list[str]) -> set[str]:
+    """Every name :func:`flatten_metrics` can produce for these classes (for validating keys)."""
+    from parta2.eval.recall import IOU_THRESHOLDS, ROI_COUNTS
+
+    names = set()
+    for c in classes:
+        for key in (c, f"{c}@relaxed"):
+            for ap in ("AP_R11", "AP_R40"):
+                for m in ("bbox", "bev", "3d", "aos"):
+                    names |= {f"{key}/{ap}/{m}/{d}" for d in _DIFFS}
+        names |= {f"recall/{c}/{t:g}/{n}" for t in IOU_THRESHOLDS for n in ROI_COUNTS}
+        names |= {f"part_error/{c}/{a}" for a in ("x", "y", "z", "mean")}
+    return names
+
+
+def flatten_metrics(result: dict) -> dict[str, float]:
+    """The numbers of an :func:`evaluate_model` result as ``{name: float}`` (see module doc)."""
+    flat: dict[str, float] = {}
+    for key, entry in (result.get("kitti") or {}).items():
+        for ap in ("AP_R11", "AP_R40"):
+            for m, values in entry[ap].items():
+                if values is not None:
+                    flat.update({f"{key}/{ap}/{m}/{d}": float(v) for d, v in zip(_DIFFS, values)})
+    for cls, rec in (result.get("recall") or {}).items():
+        for t, per_n in rec["recall"].items():
+            flat.update({f"recall/{cls}/{t}/{n}": v for n, v in per_n.items() if v is not None})
+    for cls, err in (result.get("part_error") or {}).items():
+        flat.update({f"part_error/{cls}/{a}": err[a] for a in ("x", "y", "z", "mean")
+                     if err.get(a) is not None})
+    return flat
+
+
+def select_metric(flat: dict[str, float], key: str, classes: list[str]) -> tuple[str, float | None]:
+    """``(key, value)`` of the metric that picks best.pt (default: first class 3D R40 moderate)."""
+    key = key or f"{classes[0]}/AP_R40/3d/moderate"
+    value = flat.get(key)
+    return key, (float(value) if value is not None and math.isfinite(value) else None)
+
+
+def check_metric_name(key: str, classes: list[str]) -> None:
+    """Raise ConfigError if ``train.best_metric`` names no metric evaluation can produce."""
+    if key and key not in metric_names(classes):
+        raise ConfigError(f"train.best_metric: unknown metric {key!r} "
+                          f"(e.g. {classes[0]}/AP_R40/3d/moderate, recall/{classes[0]}/0.7/100)")
+
+
+def _default_make_loader(dataset, cfg, batch_size, num_workers, sampler=None):
+    from parta2.engine.train import default_components
+
+    return default_components().make_loader(dataset, cfg, batch_size, num_workers, sampler)
+
+
+@torch.no_grad()
+def evaluate_model(
+    model: nn.Module,
+    cfg: Any,
+    dataset: Any,
+    *,
+    out_dir: str | Path | None = None,
+    device: torch.device | str | None = None,
+    make_loader: Any = None,
+    batch_size: int = 1,
+    num_workers: int = 0,
+    progress: bool = True,
+) -> dict:
+    """Detections on every frame of ``dataset`` and their metrics (see the module doc).
+
+    Args:
+        model: eval-mode forward returns ``list[Detections]`` (one per frame).
+        cfg: the run config (``engine.config.Config``).
+        dataset: frames with ``annos`` (full KITTI labels) for the KITTI metric, ``calib``
+            for result files; frames without them are detected but not scored.
+        out_dir: where to write ``data/``, ``kitti_table.txt`` and ``metrics.json`` (None: nowhere).
+        make_loader: ``(dataset, cfg, batch_size, num_workers, sampler) -> loader`` of
+            ``Batch`` es with ``frames`` kept (default: the KITTI ``make_dataloader``).
+    Returns:
+        the metrics.json content.
+    """
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    classes = list(cfg.class_names)
+    make_loader = make_loader or _default_make_loader
+    loader = make_loader(dataset, cfg, batch_size, num_workers, None)
+    out_dir = Path(out_dir) if out_dir is not None else None
+    if out_dir is not None:
+        (out_dir / "data").mkdir(parents=True, exist_ok=True)
+    was_training = model.training
+    model.eval()
+    recall = {c: RecallAccumulator() for c in classes}
+    part = {c: PartErrorAccumulator() for c in classes}
+    gt_annos, det_annos = [], []
+    scored = True
+    n_frames, seconds = 0, 0.0
+    bar = tqdm(total=len(dataset), desc="evaluate", disable=not progress, dynamic_ncols=True,
+               unit="frame", leave=False)
+    for batch in loader:
+        if batch is None:
+            continue
+        t0 = time.perf_counter()
+        dets = model(batch.to(device))
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        seconds += time.perf_counter() - t0
+        for frame, det in zip(batch.frames, dets, strict=True):
+            det = det.to("cpu")
+            n_frames += 1
+            if frame.calib is not None:
+                objects = detections_to_kitti(det, frame.calib, tuple(frame.image_size))
+                if out_dir is not None:
+                    from parta2.data.kitti import write_label
+
+                    write_label(out_dir / "data" / f"{frame.frame_id}.txt", objects)
+            else:
+                objects = None
+            scored = scored and objects is not None and frame.annos is not None
+            if scored:
+                gt_annos.append(frame.annos)
+                det_annos.append(objects)
+            _add_stage_one(recall, part, frame, det)
+        bar.update(len(batch.frames))
+    bar.close()
+    if was_training:
+        model.train()
+
+    result: dict = {"split": getattr(dataset, "split", None), "num_frames": n_frames}
+    if scored and n_frames:
+        from parta2.eval.kitti import evaluate
+
+        result["kitti"] = evaluate(gt_annos, det_annos, classes)
+    else:
+        result["kitti"] = None
+    result["recall"] = {c: r.result() for c, r in recall.items() if r.num_gt}
+    result["part_error"] = {c: p.result() for c, p in part.items() if p.errors}
+    result["seconds_per_frame"] = seconds / n_frames if n_frames else None
+    result["flat"] = flatten_metrics(result)
+    if out_dir is not None:
+        _write_outputs(result, out_dir)
+    return result
+
+
+def _add_stage_one(recall: dict, part: dict, frame, det: Detections) -> None:
+    """Feed one frame's proposals and point outputs to the per-class accumulators."""
+    names = np.asarray(frame.gt_names)
+    diff = torch.as_tensor(np.asarray(frame.difficulty, dtype=np.int64))
+    boxes = torch.as_tensor(np.asarray(frame.gt_boxes, dtype=np.float32)).reshape(-1, 7)
+    for cls in recall:
+        mask = torch.as_tensor(names == cls) if len(names) else torch.zeros(0, dtype=torch.bool)
+        if det.proposals is not None:
+            moderate = mask & (diff >= 0) & (diff <= 1)
+            recall[cls].add(det.proposals, boxes[moderate], scores=det.proposal_scores)
+        if det.point_part_locs is not None and det.point_coords is not None:
+            part[cls].add(det.point_coords, det.point_part_locs, boxes[mask], diff[mask])
+
+
+def _write_outputs(result: dict, out_dir: Path) -> None:
+    from parta2.eval.kitti import format_table
+
+    if result["kitti"] is not None:
+        (out_dir / "kitti_table.txt").write_text(format_table(result["kitti"]) + "\n")
+    tmp = out_dir / "metrics.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2, allow_nan=True))
+    tmp.replace(out_dir / "metrics.json")
+
+
+def summary_lines(result: dict) -> list[str]:
+    """Human-readable lines: the KITTI table, recall at 100 RoIs, part error."""
+    from parta2.eval.kitti import format_table
+
+    lines = []
+    if result.get("kitti"):
+        lines.append(format_table(result["kitti"]))
+    for cls, rec in (result.get("recall") or {}).items():
+        r = rec["recall"]
+        row = ", ".join(f"IoU {t}: " + " ".join(f"{n}:{v:.1f}" for n, v in per.items()
+                                                if v is not None) for t, per in r.items())
+        lines.append(f"{cls} proposal recall (moderate, % by #RoIs; mean "
+                     f"{rec['mean_proposals']:.0f} proposals/frame) {row}")
+    for cls, err in (result.get("part_error") or {}).items():
+        if err["mean"] is not None:
+            lines.append(f"{cls} part-location error over {err['num_objects']} objects: "
+                         f"x {err['x']:.4f} y {err['y']:.4f} z {err['z']:.4f} "
+                         f"mean {err['mean']:.4f}")
+    if result.get("seconds_per_frame") is not None:
+        lines.append(f"{result['num_frames']} frames, {result['seconds_per_frame']:.3f} s/frame "
+                     "(model forward)")
+    return lines
+
+
+def evaluate_from_args(args) -> int:
+    """``parta2 evaluate`` (see ``parta2.cli``)."""
+    from parta2.engine.inference import model_from_checkpoint
+    from parta2.engine.train import default_components
+
+    model, cfg = model_from_checkpoint(args.checkpoint, device=args.device)
+    comps = default_components()
+    dataset = comps.build_dataset(cfg, Path(args.data), args.split, False)
+    out = Path(args.out)
+    result = evaluate_model(model, cfg, dataset, out_dir=out, make_loader=comps.make_loader,
+                            batch_size=cfg.train.batch_size, num_workers=cfg.train.num_workers)
+    print("\n".join(summary_lines(result)))
+    print(f"results: {out / 'data'}  metrics: {out / 'metrics.json'}")
+    return 0

@@ -1,0 +1,564 @@
+"""The training loop: ``parta2 train`` (and ``torchrun ... -m parta2 train``).
+
+One step: collate -> forward (``structures.Losses``) -> finite check (agreed
+over processes) -> backward -> gradient clipping -> optimiser step ->
+scheduler step (per iteration). The run folder gets ``config.yaml``,
+``checkpoints/{last,best}.pt``, ``log.txt``, ``metrics.jsonl`` and
+``loss.png`` / ``ap.png`` (see ``engine.runlog``).
+
+Exact resume. A checkpoint is written at a step boundary and holds the model,
+optimiser, scheduler, AMP scaler, ``(epoch, batch_in_epoch, step)`` and every
+process's RNG states. Nothing else carries state between steps: the data
+order is a function of ``(seed, epoch)`` (``engine.sampler.SeededSampler``),
+augmentation and the voxel subset functions of ``(data.seed, epoch, sample)``
+(``KittiDataset.set_epoch`` / ``FrameCollator``), the loaders draw their
+worker seeds from their own generators (never the global torch RNG, which is
+the dropout stream), a resumed epoch skips the consumed samples in the
+sampler, and evaluation runs inside a forked RNG. So on CPU a run stopped at
+any step and resumed ends bit-identical to an uninterrupted one (tested).
+
+Stopping: Ctrl-C (SIGINT) or SIGTERM asks the loop to stop after the current
+step; it writes ``last.pt`` and returns, so ``--resume`` loses nothing; a
+second Ctrl-C aborts at once. A hard kill loses the steps since the last
+checkpoint (``train.checkpoint_every``), never the checkpoint itself (atomic
+writes).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from collections.abc import Callable
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from parta2.engine import distributed as D
+from parta2.engine.checkpoint import (
+    atomic_copy,
+    capture_rng_state,
+    load_checkpoint,
+    load_model_state,
+    restore_rng_state,
+    save_checkpoint,
+    unwrap_model,
+)
+from parta2.engine.config import Config, TrainConfig, config_to_dict, load_config, save_config
+from parta2.engine.runlog import RunLog
+from parta2.engine.sampler import SeededSampler, derive_seed
+from parta2.errors import CheckpointError, Parta2Error
+
+__all__ = [
+    "Components",
+    "TrainResult",
+    "TrainingError",
+    "default_components",
+    "build_optimizer",
+    "build_scheduler",
+    "seed_everything",
+    "train",
+    "train_from_args",
+]
+
+
+class TrainingError(Parta2Error):
+    """Training cannot go on (e.g. too many non-finite losses in a row)."""
+
+
+# --------------------------------------------------------------------------- components
+
+
+@dataclass
+class Components:
+    """What a run is built from. The defaults are parta2's model and KITTI data;
+    tests substitute small stand-ins honouring the same interfaces.
+
+    Attributes:
+        build_model: ``(cfg) -> nn.Module`` whose ``forward(batch)`` returns
+            ``structures.Losses`` in train mode and ``list[Detections]`` in eval mode.
+        build_dataset: ``(cfg, root, split, training) -> Dataset`` of
+            ``structures.Frame``; ``set_epoch(epoch)`` selects the epoch's
+            augmentation draws (which must depend only on (seed, epoch, index)).
+        make_loader: ``(dataset, cfg, batch_size, num_workers, sampler) -> DataLoader``
+            of ``structures.Batch`` (``None`` for an evaluation batch of only bad
+            frames); ``sampler`` None means the dataset order.
+    """
+
+    build_model: Callable[[Config], nn.Module]
+    build_dataset: Callable[[Config, Path, str, bool], Any]
+    make_loader: Callable[..., Any]
+
+
+def _build_model(cfg: Config) -> nn.Module:
+    from parta2.model import build_model
+
+    return build_model(cfg.model, cfg.class_names)
+
+
+def _build_dataset(cfg: Config, root: Path, split: str, training: bool):
+    from parta2.data.kitti import KittiDataset
+
+    return KittiDataset(root, split, cfg.class_names, cfg.data, training=training)
+
+
+def _make_loader(dataset, cfg: Config, batch_size: int, num_workers: int, sampler=None):
+    from parta2.data.kitti.dataset import make_dataloader
+
+    return make_dataloader(dataset, cfg.data, batch_size, shuffle=False, num_workers=num_workers,
+                           seed=cfg.train.seed, sampler=sampler)
+
+
+def default_components() -> Components:
+    """parta2's model (``parta2.model.build_model``), ``KittiDataset`` and its ``make_dataloader``."""
+    return Components(_build_model, _build_dataset, _make_loader)
+
+
+# --------------------------------------------------------------------------- optimisation
+
+
+def build_optimizer(model: nn.Module, tcfg: TrainConfig) -> torch.optim.Optimizer:
+    """Adam (L2 decay) or AdamW (decoupled decay) over the trainable parameters."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    cls = torch.optim.AdamW if tcfg.optimizer == "adamw" else torch.optim.Adam
+    return cls(params, lr=tcfg.lr, betas=tuple(tcfg.betas), weight_decay=tcfg.weight_decay)
+
+
+def _cosine_factor(step: int, total: int, tcfg: TrainConfig) -> float:
+    """lr multiplier of the ``cosine`` schedule at iteration ``step`` (0-based)."""
+    if step < tcfg.warmup_steps:
+        return tcfg.warmup_ratio + (1.0 - tcfg.warmup_ratio) * step / tcfg.warmup_steps
+    span = max(total - tcfg.warmup_steps, 1)
+    t = min(step - tcfg.warmup_steps, span) / span
+    return tcfg.min_lr_ratio + (1.0 - tcfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def build_scheduler(optimizer: torch.optim.Optimizer, tcfg: TrainConfig, total_steps: int):
+    """The per-iteration lr schedule over ``total_steps`` iterations."""
+    total_steps = max(int(total_steps), 1)
+    if tcfg.schedule == "onecycle":
+        return torch.optim.lr_scheduler.OneCycleLR(
+            optimizer, max_lr=tcfg.lr, total_steps=total_steps,
+            pct_start=tcfg.onecycle_pct_start, anneal_strategy="cos",
+            div_factor=tcfg.onecycle_div_factor, final_div_factor=tcfg.onecycle_final_div_factor,
+            cycle_momentum=True, max_momentum=tcfg.onecycle_moms[0],
+            base_momentum=tcfg.onecycle_moms[1],
+        )
+    if tcfg.schedule == "cosine":
+        return torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda step: _cosine_factor(step, total_steps, tcfg)
+        )
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python ``random``, numpy's global RNG and torch (CPU and CUDA)."""
+    import random
+
+    random.seed(seed)
+    np.random.seed(seed % (1 << 32))
+    torch.manual_seed(seed)
+
+
+# --------------------------------------------------------------------------- stop requests
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM -> stop after the current step; a second SIGINT aborts."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, signum, frame) -> None:
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+        tqdm.write("parta2 train: stopping after this step (writes last.pt; Ctrl-C again aborts)")
+
+    @contextmanager
+    def installed(self):
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handler)
+        try:
+            yield self
+        finally:
+            for sig, old in self._old.items():
+                signal.signal(sig, old)
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` did.
+
+    Attributes:
+        run_dir / last_checkpoint / best_checkpoint: paths (best None if never evaluated).
+        epoch: epochs completed; step: optimiser steps taken in total (skipped ones included).
+        finished: all epochs done (False: stopped by ``max_steps`` or a signal).
+        metrics: the last evaluation's flat metrics ({} if none).
+    """
+
+    run_dir: Path
+    last_checkpoint: Path
+    best_checkpoint: Path | None
+    epoch: int
+    step: int
+    finished: bool
+    metrics: dict = field(default_factory=dict)
+
+
+def _config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two plain config trees."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _config_diff(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix[:-1]}: {a!r} -> {b!r}"]
+
+
+class _Trainer:
+    """State of one training run (one per process)."""
+
+    def __init__(self, cfg: Config, data_root: Path, run_dir: Path, components: Components,
+                 device: str | None, progress: bool) -> None:
+        self.cfg, self.tcfg = cfg, cfg.train
+        self.data_root, self.run_dir = Path(data_root), Path(run_dir)
+        self.ckpt_dir = self.run_dir / "checkpoints"
+        self.components = components
+        self.dist, self.device = D.setup(device, cfg.train.dist_timeout_min)
+        self.log = RunLog(self.run_dir, enabled=self.dist.is_main, echo=progress)
+        self.show_bar = progress and self.dist.is_main
+        self.stop = _StopFlag()
+        self.best_value: float | None = None
+        self.metrics: dict = {}
+
+    # ---------------------------------------------------------------- building
+
+    def build(self) -> None:
+        cfg, tcfg = self.cfg, self.tcfg
+        from parta2.engine.evaluate import check_metric_name
+
+        check_metric_name(tcfg.best_metric, cfg.class_names)
+        if tcfg.deterministic:
+            torch.use_deterministic_algorithms(True)
+        seed_everything(tcfg.seed)  # identical initial weights on every rank
+        model = self.components.build_model(cfg).to(self.device)
+        if self.dist.enabled and tcfg.sync_bn:
+            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        self.model = model
+        self.optimizer = build_optimizer(model, tcfg)
+        self.train_set = self.components.build_dataset(cfg, self.data_root, "train", True)
+        if len(self.train_set) == 0:
+            raise Parta2Error(f"{self.data_root}: the train split is empty")
+        self.sampler = SeededSampler(
+            len(self.train_set), seed=tcfg.seed, shuffle=True,
+            num_replicas=self.dist.world_size, rank=self.dist.rank,
+        )
+        self.loader = self.components.make_loader(
+            self.train_set, cfg, tcfg.batch_size, tcfg.num_workers, self.sampler)
+        self.steps_per_epoch = math.ceil(self.sampler.per_rank / tcfg.batch_size)
+        self.total_steps = tcfg.epochs * self.steps_per_epoch
+        self.scheduler = build_scheduler(self.optimizer, tcfg, self.total_steps)
+        self.use_amp = tcfg.amp and self.device.type == "cuda"
+        self.scaler = torch.amp.GradScaler("cuda") if self.use_amp else None
+        if self.dist.enabled:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.ddp = nn.parallel.DistributedDataParallel(
+                model, device_ids=ids, find_unused_parameters=tcfg.find_unused_parameters
+            )
+        else:
+            self.ddp = model
+        self.params = [p for p in model.parameters() if p.requires_grad]
+
+    def _autocast(self):
+        if self.use_amp:
+            return torch.autocast("cuda", dtype=torch.float16)
+        if self.tcfg.cpu_bf16 and self.device.type == "cpu":
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return nullcontext()
+
+    # ---------------------------------------------------------------- checkpoints
+
+    def save(self, epoch: int, batch_in_epoch: int, step: int) -> Path:
+        """Write last.pt (collective: every rank's RNG state is gathered)."""
+        rng = D.all_gather_objects(capture_rng_state(), self.dist)
+        path = self.ckpt_dir / "last.pt"
+        if self.dist.is_main:
+            save_checkpoint(
+                path, model=self.model, config=config_to_dict(self.cfg),
+                class_names=self.cfg.class_names, optimizer=self.optimizer,
+                scheduler=self.scheduler, scaler=self.scaler,
+                progress={"epoch": epoch, "batch_in_epoch": batch_in_epoch, "step": step,
+                          "best_value": self.best_value, "world_size": self.dist.world_size,
+                          "steps_per_epoch": self.steps_per_epoch},
+                rng=rng, metrics=self.metrics,
+            )
+        return path
+
+    def restore(self) -> tuple[int, int, int]:
+        """Load last.pt; returns ``(epoch, batch_in_epoch, step)`` to continue from."""
+        path = self.ckpt_dir / "last.pt"
+        if not path.is_file():
+            raise CheckpointError(f"--resume: nothing to resume, {path} does not exist")
+        ckpt = load_checkpoint(path, map_location=self.device)
+        diff = _config_diff(ckpt["config"], config_to_dict(self.cfg))
+        if diff:
+            self.log.info("resuming with a changed config (the run will differ from an "
+                          "uninterrupted one): " + "; ".join(diff[:8]))
+        load_model_state(self.model, ckpt, source=path)
+        try:
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+            self.scheduler.load_state_dict(ckpt["scheduler"])
+            if self.scaler is not None and ckpt.get("scaler"):
+                self.scaler.load_state_dict(ckpt["scaler"])
+        except (KeyError, ValueError, TypeError, RuntimeError) as exc:
+            raise CheckpointError(f"{path}: cannot restore the optimiser/scheduler: {exc}") from exc
+        if isinstance(self.scheduler, torch.optim.lr_scheduler.OneCycleLR):
+            self.scheduler.total_steps = self.total_steps
+        prog = ckpt.get("progress") or {}
+        self.best_value = prog.get("best_value")
+        self.metrics = dict(ckpt.get("metrics") or {})
+        rng = ckpt.get("rng") or []
+        if len(rng) == self.dist.world_size:
+            restore_rng_state(rng[self.dist.rank])
+        else:
+            self.log.info(f"checkpoint was written by {len(rng)} process(es), this run has "
+                          f"{self.dist.world_size}: RNG streams are re-seeded")
+            seed_everything(derive_seed(self.tcfg.seed, prog.get("step", 0), self.dist.rank))
+        epoch, batch, step = int(prog["epoch"]), int(prog["batch_in_epoch"]), int(prog["step"])
+        if prog.get("steps_per_epoch", self.steps_per_epoch) != self.steps_per_epoch:
+            self.log.info("the number of steps per epoch changed since the checkpoint: "
+                          "continuing at the start of its next epoch")
+            epoch, batch = (epoch + 1, 0) if batch else (epoch, 0)
+        self.log.truncate_after(step)
+        self.log.info(f"resumed from {path} at epoch {epoch + 1}, batch {batch}, step {step}")
+        return epoch, batch, step
+
+    # ---------------------------------------------------------------- evaluation
+
+    def evaluate(self, epoch: int, step: int) -> None:
+        """Evaluate on the val split (rank 0; others wait) without touching training RNG."""
+        split = self.tcfg.eval_split
+        if not split:
+            return
+        if self.dist.is_main:
+            from parta2.engine.evaluate import evaluate_model, flatten_metrics, select_metric
+
+            py_np = capture_rng_state()
+            with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
+                dataset = self.components.build_dataset(self.cfg, self.data_root, split, False)
+                result = evaluate_model(
+                    unwrap_model(self.model), self.cfg, dataset,
+                    out_dir=self.run_dir / "eval" / f"epoch_{epoch + 1:03d}",
+                    device=self.device, make_loader=self.components.make_loader,
+                    batch_size=self.tcfg.batch_size, num_workers=self.tcfg.num_workers,
+                    progress=self.show_bar,
+                )
+            restore_rng_state(py_np)
+            self.model.train()
+            self.metrics = flatten_metrics(result)
+            self.log.record({"kind": "eval", "epoch": epoch, "step": step, "metrics": self.metrics})
+            key, value = select_metric(self.metrics, self.tcfg.best_metric, self.cfg.class_names)
+            self.log.info(f"epoch {epoch + 1}: {key} = {value:.2f}")
+            self.is_best = value is not None and math.isfinite(value) and (
+                self.best_value is None or value > self.best_value)
+            if self.is_best:
+                self.best_value = value
+        D.barrier(self.dist)
+
+    # ---------------------------------------------------------------- loop
+
+    def _epoch_batches(self, epoch: int, start_batch: int):
+        """The loader positioned at ``(epoch, start_batch)`` (its sampler skips the rest)."""
+        if hasattr(self.train_set, "set_epoch"):
+            self.train_set.set_epoch(epoch)
+        self.sampler.set_epoch(epoch, start=start_batch * self.tcfg.batch_size)
+        return self.loader
+
+    def step(self, batch) -> tuple[bool, Any, float]:
+        """One optimisation step; returns (finite, loss floats or None, grad norm)."""
+        batch = batch.to(self.device)
+        with self._autocast():
+            losses = self.ddp(batch)
+        loss = losses.total
+        bad = torch.stack([(~torch.isfinite(loss.detach())).float(),
+                           torch.tensor(float(self.stop.requested), device=loss.device)])
+        bad = D.all_reduce_max(bad, self.dist)
+        self.stop_all = bool(bad[1] > 0)
+        if bad[0] > 0:
+            self.optimizer.zero_grad(set_to_none=True)
+            return False, losses, float("nan")
+        if self.scaler is not None:
+            self.scaler.scale(loss).backward()
+            self.scaler.unscale_(self.optimizer)
+        else:
+            loss.backward()
+        max_norm = self.tcfg.grad_clip if self.tcfg.grad_clip > 0 else float("inf")
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, max_norm))
+        finite = math.isfinite(grad_norm)
+        if self.scaler is not None:  # the scaler skips inf/nan steps itself (and lowers its scale)
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            finite = True
+        elif finite:
+            self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        return finite, losses, grad_norm
+
+    def run(self, resume: bool, max_steps: int | None) -> TrainResult:
+        tcfg = self.tcfg
+        if self.dist.is_main:
+            if not resume and (self.ckpt_dir / "last.pt").exists():
+                raise Parta2Error(f"{self.run_dir} already holds a run; pass --resume to continue "
+                                  "it or choose another --out")
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            save_config(self.cfg, self.run_dir / "config.yaml")
+        D.barrier(self.dist)
+        self.build()
+        epoch, batch_in_epoch, step = 0, 0, 0
+        if resume:
+            epoch, batch_in_epoch, step = self.restore()
+        else:
+            seed_everything(derive_seed(tcfg.seed, 1, self.dist.rank))  # dropout stream per rank
+            self.log.info(f"training {type(self.model).__name__} on {self.device} x "
+                          f"{self.dist.world_size}: {len(self.train_set)} frames, "
+                          f"{self.steps_per_epoch} steps/epoch, {tcfg.epochs} epochs")
+        self.ddp.train()
+        bar = tqdm(total=self.total_steps, initial=step, disable=not self.show_bar,
+                   dynamic_ncols=True, unit="step", smoothing=0.1)
+        self.nonfinite, self.stop_all, self.is_best = 0, False, False
+        self.tick = time.perf_counter()
+        stopped = False
+        with self.stop.installed():
+            while epoch < tcfg.epochs and not stopped:
+                bar.set_description(f"epoch {epoch + 1}/{tcfg.epochs}")
+                for batch in self._epoch_batches(epoch, batch_in_epoch):
+                    self._train_step(batch, bar, epoch, step + 1)
+                    step, batch_in_epoch = step + 1, batch_in_epoch + 1
+                    stopped = self.stop_all or (max_steps is not None and step >= max_steps)
+                    if batch_in_epoch >= self.steps_per_epoch:
+                        break  # the epoch's end is handled below (eval + checkpoint)
+                    if stopped or (tcfg.checkpoint_every and step % tcfg.checkpoint_every == 0):
+                        self.save(epoch, batch_in_epoch, step)
+                    if stopped:
+                        break
+                if batch_in_epoch >= self.steps_per_epoch:
+                    self._end_epoch(epoch, step)
+                    epoch, batch_in_epoch = epoch + 1, 0
+        finished = epoch >= tcfg.epochs
+        bar.close()
+        if not finished:
+            self.log.info(f"stopped at step {step} (epoch {epoch + 1}); continue with --resume")
+        else:
+            self.log.info(f"finished {tcfg.epochs} epochs ({step} steps)")
+        best = self.ckpt_dir / "best.pt"
+        return TrainResult(self.run_dir, self.ckpt_dir / "last.pt",
+                           best if best.exists() else None, epoch, step, finished, self.metrics)
+
+    def _train_step(self, batch, bar, epoch: int, step: int) -> None:
+        """:meth:`step` plus the scheduler, non-finite bookkeeping and logging (``step``: 1-based)."""
+        finite, losses, grad_norm = self.step(batch)
+        self.scheduler.step()
+        bar.update(1)
+        if not finite:
+            self.nonfinite += 1
+            self.log.info(f"step {step}: non-finite loss or gradient "
+                          f"({losses.as_floats()}); step skipped ({self.nonfinite} in a row)")
+            if self.nonfinite >= self.tcfg.max_nonfinite_steps:
+                raise TrainingError(
+                    f"{self.nonfinite} consecutive steps with a non-finite loss/gradient (last "
+                    f"at step {step}); lower train.lr or check the data. The last good "
+                    f"checkpoint is {self.ckpt_dir / 'last.pt'}")
+            return
+        self.nonfinite = 0
+        if step % self.tcfg.log_every == 0 or step == self.total_steps:
+            self._log_step(bar, epoch, step, losses, grad_norm)
+
+    def _end_epoch(self, epoch: int, step: int) -> None:
+        """Evaluate if due, write last.pt (at the next epoch's start) and best.pt, plot."""
+        tcfg = self.tcfg
+        self.is_best = False
+        if epoch + 1 == tcfg.epochs or (tcfg.eval_every and (epoch + 1) % tcfg.eval_every == 0):
+            self.evaluate(epoch, step)
+        self.save(epoch + 1, 0, step)
+        if self.dist.is_main:
+            if self.is_best:
+                atomic_copy(self.ckpt_dir / "last.pt", self.ckpt_dir / "best.pt")
+            if tcfg.plot:
+                self.log.plot()
+
+    def _log_step(self, bar, epoch: int, step: int, losses, grad_norm: float) -> None:
+        floats = losses.as_floats()
+        names = sorted(floats)
+        vals = D.all_reduce_mean(torch.tensor([floats[k] for k in names], dtype=torch.float64,
+                                              device=self.device), self.dist).tolist()
+        floats = dict(zip(names, vals))
+        now, tick = time.perf_counter(), self.tick
+        self.tick = now
+        lr = self.optimizer.param_groups[0]["lr"]
+        if self.dist.is_main:
+            bar.set_postfix({k: f"{v:.3g}" for k, v in floats.items()} | {"lr": f"{lr:.2e}"},
+                            refresh=False)
+            self.log.record({"kind": "train", "epoch": epoch, "step": step, "lr": lr,
+                             "loss": floats, "grad_norm": grad_norm,
+                             "sec_per_step": (now - tick) / self.tcfg.log_every})
+
+
+def train(
+    cfg: Config,
+    data_root: str | Path,
+    run_dir: str | Path,
+    *,
+    resume: bool = False,
+    device: str | None = None,
+    components: Components | None = None,
+    max_steps: int | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train (or with ``resume`` continue) a run.
+
+    Args:
+        cfg: the run config.
+        data_root: KITTI-layout dataset root (splits ``train`` and ``cfg.train.eval_split``).
+        run_dir: the run folder (created; must not hold a run unless ``resume``).
+        device: ``cpu``/``cuda``/``cuda:1``; default cuda if available.
+        components: model/dataset/collate builders (default :func:`default_components`).
+        max_steps: stop (with a checkpoint) once this many global steps are done.
+        progress: show the tqdm bar and echo log lines.
+    """
+    trainer = _Trainer(cfg, Path(data_root), Path(run_dir), components or default_components(),
+                       device, progress)
+    try:
+        return trainer.run(resume, max_steps)
+    finally:
+        trainer.dist.shutdown()
+
+
+def train_from_args(args) -> int:
+    """``parta2 train`` (see ``parta2.cli``)."""
+    overrides = list(args.overrides or [])
+    if args.epochs is not None:
+        overrides.append(f"train.epochs={args.epochs}")
+    if args.batch_size is not None:
+        overrides.append(f"train.batch_size={args.batch_size}")
+    cfg = load_config(args.config, overrides)
+    result = train(cfg, Path(args.data), Path(args.out), resume=args.resume, device=args.device)
+    if result.finished:
+        print(f"run folder: {result.run_dir}  (last: {result.last_checkpoint}"
+              + (f", best: {result.best_checkpoint})" if result.best_checkpoint else ")"))
+    return 0
+

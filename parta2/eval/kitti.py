@@ -1,0 +1,384 @@
+"""The official KITTI object metric: 2D / BEV / 3D AP and AOS, R11 and R40.
+
+Exactly ``shared/specs/kitti-eval.md`` (the devkit's ``evaluate_object.cpp``
+[DK], which OpenPCDet's ``eval.py`` [PY] ports): per class and difficulty,
+metrics ``bbox`` (2D), ``bev``, ``3d`` and ``aos``; the strict overlap set
+(0.7/0.5/0.5) and the relaxed one (BEV/3D 0.5/0.25/0.25); neighbour classes
+(Van for Car, Person_sitting for Pedestrian), DontCare (2D only), the height /
+occlusion / truncation filters, the two matching passes, the 41-threshold
+selection and the precision maximum over threshold index. Overlaps are
+float64 (exact polygon clipping from :mod:`parta2.geometry`).
+
+Where the devkit and OpenPCDet differ (spec §6) this module follows:
+- GT height test ``<=`` MIN_HEIGHT ([DK], [PY]);
+- every requested class is evaluated, AP 0 without detections ([PY]);
+- DontCare and class names compared case-insensitively ([DK]);
+- AOS is reported (``None`` otherwise) unless some detection has alpha == −10 ([DK]).
+
+Annotations (``gt_annos`` / ``det_annos``): one entry per frame, in the same
+frame order, each either a ``list[KittiObject]`` (:mod:`parta2.data.kitti`;
+detections need a score) or an OpenPCDet-style dict of arrays ``name (N,)``,
+``truncated``, ``occluded``, ``alpha``, ``bbox (N,4)``, ``dimensions (N,3)`` in
+OpenPCDet's **l, h, w** order, ``location (N,3)``, ``rotation_y``, ``score``
+(detections). GT objects of every type (DontCare included) go in the GT list.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from parta2.data.kitti.io import KittiObject, read_label_arrays, read_split
+from parta2.errors import ConfigError, DataFormatError
+from parta2.eval.kitti_match import (
+    MAX_OCCLUSION,
+    MAX_TRUNCATION,
+    MIN_HEIGHT,
+    ap_r11,
+    ap_r40,
+    max_to_the_right,
+    precision_curve,
+)
+from parta2.eval.kitti_overlap import (
+    camera_to_geometry_boxes,
+    image_overlap_aligned,
+    pair_overlaps,
+    same_frame_pairs,
+)
+
+__all__ = [
+    "CLASS_NAMES",
+    "DEFAULT_CLASSES",
+    "DIFFICULTIES",
+    "METRICS",
+    "MIN_OVERLAPS",
+    "evaluate",
+    "evaluate_folders",
+    "format_table",
+]
+
+CLASS_NAMES = ("Car", "Pedestrian", "Cyclist", "Van", "Person_sitting", "Truck")
+DEFAULT_CLASSES = ("Car", "Pedestrian", "Cyclist")
+DIFFICULTIES = ("easy", "moderate", "hard")
+METRICS = ("bbox", "bev", "3d")
+NEIGHBOUR = {"car": "van", "pedestrian": "person_sitting"}  # ignored GT of class c (spec §2)
+
+# [PY] get_official_eval_result, per class in CLASS_NAMES order (spec §5).
+_STRICT = (0.7, 0.5, 0.5, 0.7, 0.5, 0.7)
+MIN_OVERLAPS = {
+    "strict": {"bbox": _STRICT, "bev": _STRICT, "3d": _STRICT},
+    "relaxed": {
+        "bbox": (0.7, 0.5, 0.5, 0.7, 0.5, 0.5),
+        "bev": (0.5, 0.25, 0.25, 0.5, 0.25, 0.5),
+        "3d": (0.5, 0.25, 0.25, 0.5, 0.25, 0.5),
+    },
+}
+_CODE = {c.lower(): i for i, c in enumerate(CLASS_NAMES)}  # other types: len(CLASS_NAMES)
+# Detections below the largest MIN_HEIGHT may be "ignored" (idt = 1) for any class.
+_MAX_MIN_HEIGHT = max(MIN_HEIGHT)
+
+
+class _Annos:
+    """All frames' boxes concatenated in frame order, then file order.
+
+    Attributes: ``frame (N,) int64``, ``name (N,)`` lower-case str,
+    ``truncated, occluded, alpha, score (N,) float64``, ``bbox (N,4)``,
+    ``cam (N,7)`` camera box ``x, y, z, h, w, l, ry``.
+    """
+
+    def __init__(self, frame, name, values: np.ndarray):
+        self.frame = np.asarray(frame, dtype=np.int64)
+        self.name = np.asarray(name, dtype=str)
+        v = values.reshape(-1, 15)
+        self.truncated, self.occluded, self.alpha = v[:, 0], v[:, 1], v[:, 2]
+        self.bbox = v[:, 3:7]
+        self.cam = np.concatenate([v[:, 10:13], v[:, 7:10], v[:, 13:14]], axis=1)
+        self.score = v[:, 14]
+
+    def subset(self, keep: np.ndarray) -> _Annos:
+        out = _Annos.__new__(_Annos)
+        for k in ("frame", "name", "truncated", "occluded", "alpha", "bbox", "cam", "score"):
+            setattr(out, k, getattr(self, k)[keep])
+        return out
+
+    def __len__(self) -> int:
+        return self.frame.size
+
+
+def _frame_table(frame) -> tuple[list[str], np.ndarray]:
+    """One frame's annotations -> (types, (n, 15) values) as ``read_label_arrays``."""
+    if isinstance(frame, tuple) and len(frame) == 2 and isinstance(frame[1], np.ndarray):
+        return list(frame[0]), np.asarray(frame[1], dtype=np.float64).reshape(-1, 15)
+    if isinstance(frame, dict):
+        names = [str(n) for n in np.asarray(frame["name"]).reshape(-1)]
+        n = len(names)
+
+        def col(key: str, width: int, default: float = float("nan")) -> np.ndarray:
+            if key not in frame:
+                return np.full((n, width), default)
+            return np.asarray(frame[key], dtype=np.float64).reshape(n, width)
+
+        lhw = col("dimensions", 3)
+        values = np.concatenate([
+            col("truncated", 1, 0.0), col("occluded", 1, 0.0), col("alpha", 1, -10.0),
+            col("bbox", 4), lhw[:, [1, 2, 0]], col("location", 3), col("rotation_y", 1),
+            col("score", 1)], axis=1)
+        return names, values
+    objs: Sequence[KittiObject] = frame
+    values = np.array([
+        [o.truncated, o.occluded, o.alpha, *o.bbox, *o.dimensions, *o.location, o.rotation_y,
+         math.nan if o.score is None else o.score] for o in objs], dtype=np.float64)
+    return [o.type for o in objs], values.reshape(-1, 15)
+
+
+def _collect(annos: Sequence) -> _Annos:
+    names: list[str] = []
+    frames, tables = [], []
+    for i, fr in enumerate(annos):
+        t, v = _frame_table(fr)
+        names.extend(t)
+        frames.append(np.full(len(t), i, dtype=np.int64))
+        tables.append(v)
+    if not tables:
+        return _Annos(np.zeros(0, np.int64), np.zeros(0, str), np.zeros((0, 15)))
+    lower = np.char.lower(np.asarray(names, dtype=str)) if names else np.zeros(0, str)
+    return _Annos(np.concatenate(frames), lower, np.concatenate(tables))
+
+
+def _class_codes(names: np.ndarray) -> np.ndarray:
+    """(N,) lower-case names -> (N,) int64 index in CLASS_NAMES (len(CLASS_NAMES) if other)."""
+    uniq, inv = np.unique(names, return_inverse=True)
+    table = np.array([_CODE.get(u, len(CLASS_NAMES)) for u in uniq], dtype=np.int64)
+    return table[inv.reshape(-1)] if uniq.size else np.zeros(0, np.int64)
+
+
+def _gt_codes(cls: str) -> list[int]:
+    """Codes of the GT types that take part for class ``cls``: itself and its neighbour."""
+    c = cls.lower()
+    return [_CODE[c]] + ([_CODE[NEIGHBOUR[c]]] if c in NEIGHBOUR else [])
+
+
+def _canonical_classes(classes: Sequence[str]) -> list[str]:
+    by_lower = {c.lower(): c for c in CLASS_NAMES}
+    out = []
+    for c in classes:
+        if c.lower() not in by_lower:
+            raise ConfigError(f"unknown KITTI class {c!r}; choose from {', '.join(CLASS_NAMES)}")
+        if by_lower[c.lower()] not in out:
+            out.append(by_lower[c.lower()])
+    return out
+
+
+def _ignored_gt(gt: _Annos, cls: str, difficulty: int) -> np.ndarray:
+    """(G,) int8: 0 valid, 1 ignored (neighbour or too hard), -1 other class (spec §2)."""
+    c = cls.lower()
+    is_c = gt.name == c
+    neighbour = gt.name == NEIGHBOUR.get(c, "\0")
+    height = gt.bbox[:, 3] - gt.bbox[:, 1]
+    hard = ((gt.occluded > MAX_OCCLUSION[difficulty]) | (gt.truncated > MAX_TRUNCATION[difficulty])
+            | (height <= MIN_HEIGHT[difficulty]))
+    out = np.full(len(gt), -1, dtype=np.int8)
+    out[neighbour | (is_c & hard)] = 1
+    out[is_c & ~hard] = 0
+    return out
+
+
+def _ignored_det(det: _Annos, cls: str, difficulty: int) -> np.ndarray:
+    """(D,) int8: 1 if smaller than MIN_HEIGHT (any class), else 0 for class c, -1 other."""
+    height = np.abs(det.bbox[:, 1] - det.bbox[:, 3])
+    out = np.where(det.name == cls.lower(), 0, -1).astype(np.int8)
+    out[height < MIN_HEIGHT[difficulty]] = 1
+    return out
+
+
+def evaluate(gt_annos: Sequence, det_annos: Sequence, classes: Sequence[str] = DEFAULT_CLASSES,
+             *, overlap_sets: Sequence[str] = ("strict", "relaxed"),
+             compute_aos: bool | None = None) -> dict:
+    """The KITTI metric of detections against ground truth.
+
+    Args:
+        gt_annos: per frame, the GT objects (format in the module docstring).
+        det_annos: per frame (same order and length), the detections.
+        classes: any of ``CLASS_NAMES`` (case-insensitive).
+        overlap_sets: ``"strict"`` (key ``"Car"``) and/or ``"relaxed"``
+            (key ``"Car@relaxed"``), see ``MIN_OVERLAPS``.
+        compute_aos: ``None``: AOS unless a detection has alpha == −10 ([DK]).
+
+    Returns:
+        ``{"Car": {"min_overlap": {"bbox": .7, "bev": .7, "3d": .7},
+        "AP_R11": {"bbox": [e, m, h], "bev": [...], "3d": [...], "aos": [...] or None},
+        "AP_R40": {...}}, "Car@relaxed": {...}, ...}``; AP in percent (NaN only
+        in the pathological case TP+FP = 0 at a threshold, spec §6.7).
+
+    Raises:
+        ValueError: frame counts differ, or a detection has no score.
+        ConfigError: unknown class or overlap set.
+    """
+    if len(gt_annos) != len(det_annos):
+        raise ValueError(f"evaluate: {len(gt_annos)} GT frames but {len(det_annos)} detection frames")
+    classes = _canonical_classes(classes)
+    for s in overlap_sets:
+        if s not in MIN_OVERLAPS:
+            raise ConfigError(f"unknown overlap set {s!r}; choose from strict, relaxed")
+    gt_all, det = _collect(gt_annos), _collect(det_annos)
+    if np.isnan(det.score).any():
+        raise ValueError("evaluate: every detection needs a score")
+    if compute_aos is None:
+        compute_aos = not bool((det.alpha == -10).any())
+    is_dc = gt_all.name == "dontcare"
+    dc, gt = gt_all.subset(is_dc), gt_all.subset(~is_dc)
+
+    # Same-frame pairs that matter for at least one class; overlaps once per metric.
+    gt_code, det_code = _class_codes(gt.name), _class_codes(det.name)
+    det_small = np.abs(det.bbox[:, 1] - det.bbox[:, 3]) < _MAX_MIN_HEIGHT
+    gt_rel = np.zeros(len(gt), bool)
+    det_rel = det_small.copy()
+    for c in classes:
+        gt_rel |= np.isin(gt_code, _gt_codes(c))
+        det_rel |= det_code == _CODE[c.lower()]
+    pg, pd = same_frame_pairs(gt.frame, det.frame, np.flatnonzero(gt_rel), np.flatnonzero(det_rel))
+    per_class = {}
+    useful = np.zeros(pg.size, bool)
+    for c in classes:
+        m = np.isin(gt_code[pg], _gt_codes(c)) & ((det_code[pd] == _CODE[c.lower()]) | det_small[pd])
+        per_class[c] = m
+        useful |= m
+    pg, pd = pg[useful], pd[useful]
+    per_class = {c: np.flatnonzero(m[useful]) for c, m in per_class.items()}
+    det_boxes, gt_boxes = camera_to_geometry_boxes(det.cam), camera_to_geometry_boxes(gt.cam)
+    bev = pair_overlaps(det_boxes, gt_boxes, pd, pg, "bev")
+    # 3D IoU <= BEV IoU (the height overlap is at most the smaller height), so pairs at or
+    # below the smallest 3D threshold in use can never count and are left 0.
+    min_3d = min(MIN_OVERLAPS[s]["3d"][CLASS_NAMES.index(c)] for s in overlap_sets for c in classes)
+    todo = np.flatnonzero(bev > min_3d)
+    ov_3d = np.zeros(pg.size)
+    ov_3d[todo] = pair_overlaps(det_boxes, gt_boxes, pd[todo], pg[todo], "3d")
+    overlaps = {
+        "bbox": image_overlap_aligned(det.bbox[pd], gt.bbox[pg], criterion=-1),
+        "bev": bev,
+        "3d": ov_3d,
+    }
+    delta_alpha = gt.alpha[pg] - det.alpha[pd]
+    dc_ratio = _dontcare_ratio(det, dc)
+
+    cache: dict = {}
+    result: dict = {}
+    for c in classes:
+        ci = CLASS_NAMES.index(c)
+        idx = per_class[c]
+        for s in overlap_sets:
+            entry = {"min_overlap": {m: MIN_OVERLAPS[s][m][ci] for m in METRICS},
+                     "AP_R11": {}, "AP_R40": {}}
+            for m in METRICS:
+                thr = MIN_OVERLAPS[s][m][ci]
+                key = (c, m, thr)
+                if key not in cache:
+                    aos = compute_aos and m == "bbox"
+                    cache[key] = [
+                        _curves(gt, det, pg[idx], pd[idx], overlaps[m][idx],
+                                delta_alpha[idx] if aos else None,
+                                dc_ratio if m == "bbox" else None, c, d, thr)
+                        for d in range(len(DIFFICULTIES))]
+                curves = cache[key]
+                entry["AP_R11"][m] = [ap_r11(p) for p, _ in curves]
+                entry["AP_R40"][m] = [ap_r40(p) for p, _ in curves]
+                if m == "bbox":
+                    has = curves[0][1] is not None
+                    entry["AP_R11"]["aos"] = [ap_r11(a) for _, a in curves] if has else None
+                    entry["AP_R40"]["aos"] = [ap_r40(a) for _, a in curves] if has else None
+            result[c if s == "strict" else f"{c}@{s}"] = entry
+    return result
+
+
+def _dontcare_ratio(det: _Annos, dc: _Annos) -> np.ndarray:
+    """(D,) max over the frame's DontCare boxes of inter / area(det) (−inf if none)."""
+    out = np.full(len(det), -np.inf)
+    if len(dc) and len(det):
+        pdc, pdet = same_frame_pairs(dc.frame, det.frame, np.arange(len(dc)), np.arange(len(det)))
+        ratio = image_overlap_aligned(det.bbox[pdet], dc.bbox[pdc], criterion=0)
+        np.fmax.at(out, pdet, ratio)  # fmax: NaN (0/0) never counts as "inside"
+    return out
+
+
+def _curves(gt, det, pg, pd, ov, delta_alpha, dc_ratio, cls, difficulty, thr):
+    """(prec, aos) curves after the max-to-the-right step for one class/difficulty/metric."""
+    in_dc = np.zeros(len(det), bool) if dc_ratio is None else dc_ratio > thr
+    prec, aos, _ = precision_curve(
+        pg, pd, ov, _ignored_gt(gt, cls, difficulty), _ignored_det(det, cls, difficulty),
+        det.score, det.frame, in_dc, delta_alpha, thr)
+    return max_to_the_right(prec), None if aos is None else max_to_the_right(aos)
+
+
+def evaluate_folders(gt_dir: str | Path, det_dir: str | Path, split_file: str | Path | None = None,
+                     classes: Sequence[str] = DEFAULT_CLASSES, **kwargs) -> dict:
+    """:func:`evaluate` on a KITTI label folder and a result folder.
+
+    Args:
+        gt_dir: folder of ``NNNNNN.txt`` label files (15 or 16 fields per line).
+        det_dir: folder of result files (16 fields, score last); a missing file
+            means no detections for that frame.
+        split_file: ``ImageSets`` file of frame ids; default every ``*.txt`` in
+            ``gt_dir`` (sorted).
+        classes, **kwargs: passed to :func:`evaluate`.
+
+    Raises:
+        FileNotFoundError: a folder, the split file or a split frame's label is missing.
+        DataFormatError: ``"file:line: reason"`` for a malformed label/result line.
+    """
+    gt_dir, det_dir = Path(gt_dir), Path(det_dir)
+    for d, what in ((gt_dir, "ground-truth label"), (det_dir, "detection result")):
+        if not d.is_dir():
+            raise FileNotFoundError(f"{what} folder not found: {d}")
+    if split_file is not None:
+        ids = read_split(split_file)
+    else:
+        ids = sorted(p.stem for p in gt_dir.glob("*.txt"))
+        if not ids:
+            raise DataFormatError(f"{gt_dir}: no label files (*.txt)")
+    gt_annos, det_annos = [], []
+    empty = ([], np.zeros((0, 15)))
+    for i in ids:
+        label = gt_dir / f"{i}.txt"
+        if not label.is_file():
+            raise FileNotFoundError(f"ground-truth label not found: {label}")
+        gt_annos.append(read_label_arrays(label))
+        res = det_dir / f"{i}.txt"
+        det_annos.append(read_label_arrays(res, with_score=True) if res.is_file() else empty)
+    return evaluate(gt_annos, det_annos, classes, **kwargs)
+
+
+def _fmt_row(values, digits: int) -> str:
+    return ", ".join(f"{v:.{digits}f}" for v in values)
+
+
+def format_table(result: dict) -> str:
+    """The familiar text table (OpenPCDet ``get_official_eval_result`` layout)::
+
+        Car AP@0.70, 0.70, 0.70:
+        bbox AP:90.7769, 89.8973, 89.1261
+        bev  AP:...
+        3d   AP:...
+        aos  AP:90.76, 89.76, 88.97
+        Car AP_R40@0.70, 0.70, 0.70:
+        ...
+
+    One block per result key (strict set, then relaxed, per class); the aos
+    line is left out when AOS was not computed.
+    """
+    lines = []
+    for key, entry in result.items():
+        name = key.split("@")[0]
+        mo = entry["min_overlap"]
+        head = f"{mo['bbox']:.2f}, {mo['bev']:.2f}, {mo['3d']:.2f}"
+        for ap_key, label in (("AP_R11", "AP"), ("AP_R40", "AP_R40")):
+            ap = entry[ap_key]
+            lines.append(f"{name} {label}@{head}:")
+            lines.append(f"bbox AP:{_fmt_row(ap['bbox'], 4)}")
+            lines.append(f"bev  AP:{_fmt_row(ap['bev'], 4)}")
+            lines.append(f"3d   AP:{_fmt_row(ap['3d'], 4)}")
+            if ap.get("aos") is not None:
+                lines.append(f"aos  AP:{_fmt_row(ap['aos'], 2)}")
+    return "\n".join(lines)

@@ -1,0 +1,203 @@
+"""Rotated bird's-eye-view non-maximum suppression (DESIGN.md §2 box convention).
+
+Shape shorthand: N boxes, K candidates after ``pre_max``, P candidate pairs.
+
+Greedy NMS: walk the boxes by descending score, keep a box unless a kept box
+overlaps it with BEV IoU ``> iou_threshold``. Implemented blockwise so that no
+(K, K) IoU matrix is ever built and no pair is clipped needlessly:
+
+1. candidates (the top ``pre_max`` by score, stable order for ties) are cut
+   into blocks of ``_BLOCK`` in score order;
+2. each block is first tested against the boxes kept so far (only pairs whose
+   bounding circles meet, and only those whose IoU upper bound exceeds the
+   threshold are clipped exactly);
+3. the survivors of the block suppress each other by the same sparse test,
+   resolved by a cheap greedy pass over their (few) overlapping pairs on the
+   CPU;
+4. it stops as soon as ``post_max`` boxes are kept.
+
+The result equals the textbook greedy loop over a full IoU matrix
+(``tests/geometry/test_nms.py`` checks it against one).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from parta2.geometry.boxes import check_boxes
+from parta2.geometry.iou import candidate_pairs, pair_iou_bev_exceeds
+
+__all__ = ["nms_bev", "nms_bev_multiclass"]
+
+# Candidates processed per block (score order). Larger blocks mean fewer Python
+# iterations, smaller ones earlier stops at post_max; 512 is a fair middle.
+_BLOCK = 512
+
+
+def _check_scores(scores: Tensor, n: int, fn: str, name: str = "scores") -> None:
+    if not isinstance(scores, Tensor) or scores.shape != (n,):
+        got = tuple(scores.shape) if isinstance(scores, Tensor) else type(scores).__name__
+        raise ValueError(f"{fn}: argument '{name}' must be (N,) = ({n},), got {got}")
+    if scores.is_floating_point() and n and not bool(torch.isfinite(scores).all()):
+        raise ValueError(f"{fn}: argument '{name}' contains non-finite values (nan/inf)")
+
+
+def _check_limit(value: int | None, fn: str, name: str) -> None:
+    if value is not None and (not isinstance(value, (int, np.integer)) or value < 0):
+        raise ValueError(f"{fn}: argument '{name}' must be None or an int >= 0, got {value!r}")
+
+
+def _greedy(num: int, ia: np.ndarray, ib: np.ndarray, limit: int) -> np.ndarray:
+    """Greedy pass over sparse suppression pairs (ia < ib, grouped by ia); kept positions."""
+    ptr = np.searchsorted(ia, np.arange(num + 1))
+    removed = np.zeros(num, dtype=bool)
+    keep = []
+    for i in range(num):
+        if removed[i]:
+            continue
+        keep.append(i)
+        if len(keep) >= limit:
+            break
+        s, e = ptr[i], ptr[i + 1]
+        if e > s:
+            removed[ib[s:e]] = True
+    return np.asarray(keep, dtype=np.int64)
+
+
+def _nms_sorted(boxes: Tensor, thr: Tensor, post_max: int) -> Tensor:
+    """Greedy NMS of boxes already sorted by descending score.
+
+    Args:
+        boxes: (K, 7) float64. thr: (K,) float64 per-box IoU threshold (the
+            threshold of the box being suppressed). post_max: keep at most this many.
+
+    Returns:
+        (k,) int64 positions into ``boxes`` (ascending = descending score).
+    """
+    dev = boxes.device
+    kept: list[Tensor] = []
+    kept_boxes = boxes[:0]
+    n_kept = 0
+    for start in range(0, boxes.shape[0], _BLOCK):
+        if n_kept >= post_max:
+            break
+        blk, tb = boxes[start : start + _BLOCK], thr[start : start + _BLOCK]
+        alive = torch.ones(blk.shape[0], dtype=torch.bool, device=dev)
+        if n_kept:
+            ia, ib = candidate_pairs(kept_boxes, blk)
+            if ia.numel():
+                hit = pair_iou_bev_exceeds(kept_boxes[ia], blk[ib], tb[ib])
+                alive[ib[hit]] = False
+        surv = alive.nonzero(as_tuple=True)[0]
+        if surv.numel() == 0:
+            continue
+        sub, ts = blk[surv], tb[surv]
+        ia, ib = candidate_pairs(sub, sub)
+        upper = ia < ib
+        ia, ib = ia[upper], ib[upper]
+        if ia.numel():
+            hit = pair_iou_bev_exceeds(sub[ia], sub[ib], ts[ib])
+            ia, ib = ia[hit], ib[hit]
+        local = _greedy(surv.numel(), ia.cpu().numpy(), ib.cpu().numpy(), post_max - n_kept)
+        new = surv[torch.from_numpy(local).to(dev)]
+        kept.append(new + start)
+        kept_boxes = torch.cat([kept_boxes, blk[new]])
+        n_kept += new.numel()
+    if not kept:
+        return torch.zeros(0, dtype=torch.int64, device=dev)
+    return torch.cat(kept)
+
+
+def _nms(boxes64: Tensor, scores: Tensor, thr: Tensor, pre_max: int | None, post_max: int | None):
+    order = torch.sort(scores, descending=True, stable=True).indices
+    if pre_max is not None:
+        order = order[:pre_max]
+    limit = order.numel() if post_max is None else min(post_max, order.numel())
+    if limit == 0:
+        return torch.zeros(0, dtype=torch.int64, device=scores.device)
+    pos = _nms_sorted(boxes64[order], thr[order], limit)
+    return order[pos]
+
+
+def nms_bev(
+    boxes: Tensor,
+    scores: Tensor,
+    iou_threshold: float,
+    pre_max: int | None = None,
+    post_max: int | None = None,
+) -> Tensor:
+    """Rotated BEV NMS.
+
+    Args:
+        boxes: (N, 7) LiDAR boxes (z and dz are ignored).
+        scores: (N,) box scores.
+        iou_threshold: a box is suppressed by a kept, higher-scored box when
+            their BEV IoU is ``> iou_threshold``.
+        pre_max: consider only the ``pre_max`` highest-scored boxes (None: all).
+        post_max: keep at most this many (None: no limit).
+
+    Returns:
+        (K,) int64 indices into ``boxes`` by descending score (ties: lower index
+        first), on the boxes' device.
+    """
+    fn = "nms_bev"
+    check_boxes(boxes, fn, "boxes")
+    _check_scores(scores, boxes.shape[0], fn)
+    _check_limit(pre_max, fn, "pre_max")
+    _check_limit(post_max, fn, "post_max")
+    if scores.device != boxes.device:
+        raise ValueError(f"{fn}: arguments 'boxes' and 'scores' must be on one device")
+    thr = torch.full((boxes.shape[0],), float(iou_threshold), dtype=torch.float64, device=boxes.device)
+    return _nms(boxes.double(), scores, thr, pre_max, post_max)
+
+
+def nms_bev_multiclass(
+    boxes: Tensor,
+    scores: Tensor,
+    labels: Tensor,
+    iou_threshold: float | Tensor,
+    pre_max: int | None = None,
+    post_max: int | None = None,
+) -> Tensor:
+    """Class-aware rotated BEV NMS: boxes of different labels never suppress each other.
+
+    One NMS pass with the offset trick: each label's boxes are moved along x
+    by ``label * span`` (float64, beyond the extent of all boxes), so classes
+    cannot overlap. ``pre_max`` / ``post_max`` count boxes of all classes
+    together (the top ``pre_max`` scores overall; at most ``post_max`` kept).
+
+    Args:
+        boxes: (N, 7) LiDAR boxes.
+        scores: (N,) scores.
+        labels: (N,) integer class labels (any values, e.g. 1..K).
+        iou_threshold: a float for every class, or a (N,) tensor holding each
+            box's own class threshold (e.g. ``thr_per_class[labels]``).
+        pre_max, post_max: as in :func:`nms_bev`.
+
+    Returns:
+        (K,) int64 indices into ``boxes`` by descending score.
+    """
+    fn = "nms_bev_multiclass"
+    check_boxes(boxes, fn, "boxes")
+    n = boxes.shape[0]
+    _check_scores(scores, n, fn)
+    _check_scores(labels, n, fn, "labels")
+    if labels.is_floating_point():
+        raise ValueError(f"{fn}: argument 'labels' must be an integer tensor, got {labels.dtype}")
+    _check_limit(pre_max, fn, "pre_max")
+    _check_limit(post_max, fn, "post_max")
+    if isinstance(iou_threshold, Tensor):
+        _check_scores(iou_threshold, n, fn, "iou_threshold")
+        thr = iou_threshold.to(device=boxes.device, dtype=torch.float64)
+    else:
+        thr = torch.full((n,), float(iou_threshold), dtype=torch.float64, device=boxes.device)
+    b64 = boxes.double()
+    if n:
+        extent = b64[:, 0:2].abs().max() + torch.hypot(b64[:, 3], b64[:, 4]).max()
+        span = 2 * extent + 10.0
+        _, dense_labels = torch.unique(labels, return_inverse=True)
+        b64 = b64.clone()
+        b64[:, 0] = b64[:, 0] + dense_labels.to(torch.float64) * span
+    return _nms(b64, scores, thr, pre_max, post_max)

@@ -1,0 +1,425 @@
+"""Typed configuration of the Part-A² model (the ``model:`` section of a run config).
+
+Build it with ``parta2.config.from_dict(ModelConfig, cfg["model"])``; unknown
+keys are errors. Defaults are the paper's (DESIGN.md §4), OpenPCDet's
+(``PartA2.yaml`` / ``PartA2_free.yaml``) where the paper is silent.
+
+A few fields default to ``None`` meaning "the variant's default"; they are
+resolved in :meth:`ModelConfig.__post_init__` so that a saved config always
+holds concrete values:
+
+================================  ===================  ===================
+field                             ``variant: anchor``  ``variant: free``
+================================  ===================  ===================
+backbone.decoder_channels         (64, 64, 32, 16)     (128, 128, 128, 128)
+backbone.decoder_fusion           ``"residual"``       ``"concat"``
+point_head.multiclass_seg         False                True
+point_head.fc_channels            ()                   ()
+proposal.test.iou_threshold       0.7                  0.85
+================================  ===================  ===================
+
+Ablation switches (paper Tables 2-9, DESIGN.md §4 last paragraph) are keys,
+not code forks:
+
+* ``stage_one_only``: no stage II; eval detections = stage-I proposals after
+  the test NMS, filtered by ``roi_head.score_threshold`` and capped at
+  ``roi_head.max_detections`` (paper Table 5, rows 1-2).
+* ``use_part_supervision``: False removes the part-location branch and loss
+  from stage I; stage II then pools canonical coordinates instead of the
+  predicted part locations (paper Table 5).
+* ``roi_head.fixed_size_pooling``: PointRCNN-like fixed-size RoI pooling
+  instead of RoI-aware pooling (paper Table 3; semantics owned by stage II).
+* ``roi_head.aggregation``: ``"sparse_conv"`` (paper) or ``"fc"`` (Table 4).
+* ``roi_head.pool_size``: RoI grid size (Table 3, 6 .. 14+).
+* ``roi_head.score_type``: ``"iou"`` (IoU-guided, paper Eq. 5) or ``"cls"``
+  (Table 7).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+__all__ = [
+    "BackboneConfig",
+    "RPNConfig",
+    "PointHeadConfig",
+    "AnchorClassConfig",
+    "AnchorHeadConfig",
+    "ClassSizeConfig",
+    "FreeHeadConfig",
+    "NMSConfig",
+    "ProposalConfig",
+    "RoIHeadConfig",
+    "LossWeights",
+    "ModelConfig",
+]
+
+
+@dataclass
+class BackboneConfig:
+    """The sparse 3D UNet (paper §3.4 "Network details", Fig. 5).
+
+    Attributes:
+        input_channels: per-voxel input features (mean x, y, z, intensity).
+        encoder_channels: widths of the four encoder levels (stride 1, 2, 4, 8).
+        decoder_channels: widths of the four up-sampling blocks, from the
+            coarsest to the full-resolution one (``None``: variant default).
+            The last one is the width of the stage-I point features.
+        decoder_fusion: ``"residual"`` — the paper's Fig. 5 block (residual
+            lateral transform, concat, SubM conv + channel reduction);
+            ``"concat"`` — concatenation then a SubM conv (Part-A²-free).
+        bev_channels: output channels of the extra z-down sparse conv
+            (kernel (3,1,1), stride (2,1,1)) on the encoder output that
+            makes the BEV map (anchor variant only).
+        bev_height: the z cells of that conv's output folded into channels;
+            the RPN input has ``bev_channels * bev_height`` channels (256).
+            A grid whose z size does not give this height is rejected with a
+            message (nz of 40..55 voxels gives 2).
+    """
+
+    input_channels: int = 4
+    encoder_channels: tuple[int, int, int, int] = (16, 32, 64, 64)
+    decoder_channels: tuple[int, int, int, int] | None = None
+    decoder_fusion: Literal["residual", "concat"] | None = None
+    bev_channels: int = 128
+    bev_height: int = 2
+
+
+@dataclass
+class RPNConfig:
+    """The SECOND-style 2D RPN backbone on the BEV map (anchor variant).
+
+    Attributes:
+        layer_nums: extra 3x3 convs per block after its first conv (5, 5).
+        layer_strides: stride of each block's first conv (1, 2).
+        num_filters: width of each block (128, 256).
+        upsample_strides: transposed-conv stride of each block's deblock, to
+            bring it back to the BEV map's stride (1, 2).
+        num_upsample_filters: width of each deblock (256, 256) -> concat 512.
+        channels_last: run the 2D convs in ``torch.channels_last`` layout.
+        bf16_autocast: run the 2D RPN under bf16 autocast (fast on CPUs with
+            AMX / AVX512-bf16; outputs are cast back to float32).
+    """
+
+    layer_nums: tuple[int, int] = (5, 5)
+    layer_strides: tuple[int, int] = (1, 2)
+    num_filters: tuple[int, int] = (128, 256)
+    upsample_strides: tuple[int, int] = (1, 2)
+    num_upsample_filters: tuple[int, int] = (256, 256)
+    channels_last: bool = False
+    bf16_autocast: bool = False
+
+
+@dataclass
+class PointHeadConfig:
+    """Foreground segmentation + intra-object part location (paper §3.1.2).
+
+    Attributes:
+        fc_channels: hidden widths of the per-point MLP before each of the seg
+            and part linear outputs (OpenPCDet PartA2: none).
+        multiclass_seg: K sigmoid segmentation logits (one per class; needed by
+            Part-A²-free to pick each point's class) instead of one foreground
+            logit (``None``: variant default).
+        focal_alpha / focal_gamma: focal loss of the segmentation (0.25, 2).
+        gt_extra_width: (dx, dy, dz) metres added to the GT boxes; points in
+            the enlarged box but not in the box are ignored (0.2 m).
+    """
+
+    fc_channels: tuple[int, ...] = ()
+    multiclass_seg: bool | None = None
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    gt_extra_width: tuple[float, float, float] = (0.2, 0.2, 0.2)
+
+
+@dataclass
+class AnchorClassConfig:
+    """The anchors and matching thresholds of one class.
+
+    Attributes:
+        class_name: a name of the run's class list.
+        size: (l, w, h) = (dx, dy, dz) metres.
+        bottom_z: z of the anchor's bottom face (LiDAR frame, metres).
+        rotations: headings (radians) of the anchors of each BEV cell.
+        matched_threshold / unmatched_threshold: BEV IoU >= matched is
+            positive, < unmatched negative, in between ignored.
+    """
+
+    class_name: str
+    size: tuple[float, float, float]
+    bottom_z: float = -1.78
+    rotations: tuple[float, ...] = (0.0, math.pi / 2)
+    matched_threshold: float = 0.6
+    unmatched_threshold: float = 0.45
+
+
+def _default_anchors() -> list[AnchorClassConfig]:
+    return [
+        AnchorClassConfig("Car", (3.9, 1.6, 1.56), -1.78, (0.0, math.pi / 2), 0.6, 0.45),
+        AnchorClassConfig("Pedestrian", (0.8, 0.6, 1.73), -1.78, (0.0, math.pi / 2), 0.5, 0.35),
+        AnchorClassConfig("Cyclist", (1.76, 0.6, 1.73), -1.78, (0.0, math.pi / 2), 0.5, 0.35),
+    ]
+
+
+@dataclass
+class AnchorHeadConfig:
+    """Anchor-based proposal head (Part-A²-anchor, paper §3.1.3).
+
+    Attributes:
+        anchors: per-class anchors; the run's classes pick theirs by name.
+        iou_type: BEV IoU used for matching: ``"axis_aligned"`` (boxes snapped
+            to the nearest axis, as OpenPCDet) or ``"rotated"`` (exact).
+        force_match_best: every GT's best anchor is positive even below the
+            threshold (OpenPCDet ``MATCHED`` of the highest IoU).
+        use_direction_classifier: the 2-bin direction classifier.
+        dir_offset / dir_limit_offset: OpenPCDet's direction bin offsets
+            (pi/4, 0): bin = floor(limit_period(heading - offset, limit, pi)).
+        smooth_l1_beta: smooth-L1 transition (OpenPCDet 1/9).
+        code_weights: per-residual weights of the box loss.
+        focal_alpha / focal_gamma: anchor classification focal loss.
+    """
+
+    anchors: list[AnchorClassConfig] = field(default_factory=_default_anchors)
+    iou_type: Literal["axis_aligned", "rotated"] = "axis_aligned"
+    force_match_best: bool = True
+    use_direction_classifier: bool = True
+    dir_offset: float = math.pi / 4
+    dir_limit_offset: float = 0.0
+    smooth_l1_beta: float = 1.0 / 9.0
+    code_weights: tuple[float, float, float, float, float, float, float] = (1.0,) * 7
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+
+
+@dataclass
+class ClassSizeConfig:
+    """Mean object size of one class (the bin coder's size prior).
+
+    Attributes:
+        class_name: a name of the run's class list.
+        size: (l, w, h) = (dx, dy, dz) metres.
+    """
+
+    class_name: str
+    size: tuple[float, float, float]
+
+
+def _default_mean_sizes() -> list[ClassSizeConfig]:
+    return [
+        ClassSizeConfig("Car", (3.9, 1.6, 1.56)),
+        ClassSizeConfig("Pedestrian", (0.8, 0.6, 1.73)),
+        ClassSizeConfig("Cyclist", (1.76, 0.6, 1.73)),
+    ]
+
+
+@dataclass
+class FreeHeadConfig:
+    """Anchor-free bin-based proposal head (Part-A²-free, paper Eq. 2-3).
+
+    Attributes:
+        fc_channels: hidden widths of the per-point box MLP.
+        loc_scope: search range S (metres) of the x/y bins (PointRCNN 3 m).
+        loc_bin_size: bin size delta (metres) (PointRCNN 0.5 m).
+        num_heading_bins: heading bins over 2 pi (12).
+        mean_sizes: per-class mean (l, w, h), the size prior of Eq. 3.
+        smooth_l1_beta: smooth-L1 transition of the residual terms (PointRCNN 1.0).
+    """
+
+    fc_channels: tuple[int, ...] = (256, 256)
+    loc_scope: float = 3.0
+    loc_bin_size: float = 0.5
+    num_heading_bins: int = 12
+    mean_sizes: list[ClassSizeConfig] = field(default_factory=_default_mean_sizes)
+    smooth_l1_beta: float = 1.0
+
+
+@dataclass
+class NMSConfig:
+    """Proposal selection of one mode.
+
+    Attributes:
+        pre_max: top-k boxes by score before NMS, per frame.
+        post_max: at most this many RoIs per frame after NMS.
+        iou_threshold: rotated BEV IoU of the NMS (``None``: variant default).
+        score_threshold: boxes below this stage-I score are dropped first.
+    """
+
+    pre_max: int = 9000
+    post_max: int = 512
+    iou_threshold: float | None = 0.8
+    score_threshold: float = 0.0
+
+
+@dataclass
+class ProposalConfig:
+    """The proposal layer: train and test settings side by side.
+
+    Attributes:
+        train: OpenPCDet PartA2 TRAIN: 9000 -> NMS 0.8 -> 512.
+        test: paper: 100 RoIs, NMS 0.7 (anchor) / 0.85 (free).
+        multiclass_nms: NMS per class instead of class-agnostic.
+    """
+
+    train: NMSConfig = field(default_factory=lambda: NMSConfig(9000, 512, 0.8))
+    test: NMSConfig = field(default_factory=lambda: NMSConfig(9000, 100, None))
+    multiclass_nms: bool = False
+
+
+@dataclass
+class RoIHeadConfig:
+    """Stage II (RoI-aware pooling + part aggregation; DESIGN.md §4 defaults).
+
+    Attributes:
+        pool_size: RoI-aware pooling grid (Lx, Ly, Lz) (14^3).
+        pool_max_points_per_voxel: cap of points per RoI voxel (OpenPCDet 128).
+        fixed_size_pooling: ablation (paper Table 3), see module docstring.
+        aggregation: ``"sparse_conv"`` (paper) or ``"fc"`` (Table 4 ablation).
+        part_channels: SubM widths of the part branch (4 -> 64 -> 64).
+        feature_channels: SubM widths of the feature branch (C -> 64 -> 64).
+        merge_channels: SubM widths after concat, before the 2x2x2 max-pool.
+        post_pool_channels: SubM widths after the max-pool (128 -> 256).
+        shared_fc: shared FC widths after flattening.
+        cls_fc / reg_fc: score and box branch FC widths.
+        dropout: dropout of the FC layers.
+        roi_per_image: RoIs sampled per frame in training (128).
+        fg_fraction: foreground fraction of the sample (0.5, 1:1).
+        fg_iou: 3D IoU at/above which a RoI is foreground (box-refined) (0.55).
+        bg_iou_lo: OpenPCDet's hard/easy background split (0.1).
+        hard_bg_ratio: fraction of backgrounds drawn from [bg_iou_lo, fg) (0.8).
+        score_type: ``"iou"`` soft label (paper Eq. 5) or ``"cls"``.
+        score_iou_lo / score_iou_hi: Eq. 5 soft label 0 below, 1 above (0.25, 0.75).
+        smooth_l1_beta: of the refinement loss.
+        score_threshold: final detections below it are dropped (post-processing).
+        nms_threshold: final rotated NMS IoU (paper 0.01).
+        max_detections: final detections per frame.
+    """
+
+    pool_size: tuple[int, int, int] = (14, 14, 14)
+    pool_max_points_per_voxel: int = 128
+    fixed_size_pooling: bool = False
+    aggregation: Literal["sparse_conv", "fc"] = "sparse_conv"
+    part_channels: tuple[int, ...] = (64, 64)
+    feature_channels: tuple[int, ...] = (64, 64)
+    merge_channels: tuple[int, ...] = (128, 128)
+    post_pool_channels: tuple[int, ...] = (128, 256)
+    shared_fc: tuple[int, ...] = (512, 512, 512)
+    cls_fc: tuple[int, ...] = (256, 256)
+    reg_fc: tuple[int, ...] = (256, 256)
+    dropout: float = 0.3
+    roi_per_image: int = 128
+    fg_fraction: float = 0.5
+    fg_iou: float = 0.55
+    bg_iou_lo: float = 0.1
+    hard_bg_ratio: float = 0.8
+    score_type: Literal["iou", "cls"] = "iou"
+    score_iou_lo: float = 0.25
+    score_iou_hi: float = 0.75
+    smooth_l1_beta: float = 1.0 / 9.0
+    score_threshold: float = 0.1
+    nms_threshold: float = 0.01
+    max_detections: int = 100
+
+
+@dataclass
+class LossWeights:
+    """Weights of the loss terms (paper L_total; each term is already normalised).
+
+    Attributes:
+        seg: L_seg (focal, normalised by the foreground count).
+        part: L_part / N_pos.
+        rpn_cls: anchor focal loss (normalised by the positive anchors).
+        rpn_box: lambda of L_box / M_pos (anchor variant) (2.0).
+        rpn_dir: beta of the direction term *inside* L_box (paper 0.1), so the
+            effective weight is ``rpn_box * rpn_dir`` = 0.2 (OpenPCDet's 0.2).
+        point_box: lambda of the bin-based L_box / N_pos (free variant) (2.0).
+        roi_score / roi_box / roi_corner: stage-II terms (1.0 each).
+    """
+
+    seg: float = 1.0
+    part: float = 1.0
+    rpn_cls: float = 1.0
+    rpn_box: float = 2.0
+    rpn_dir: float = 0.1
+    point_box: float = 2.0
+    roi_score: float = 1.0
+    roi_box: float = 1.0
+    roi_corner: float = 1.0
+
+
+_VARIANT_DEFAULTS = {
+    "anchor": {
+        "decoder_channels": (64, 64, 32, 16),
+        "decoder_fusion": "residual",
+        "multiclass_seg": False,
+        "test_nms": 0.7,
+    },
+    "free": {
+        "decoder_channels": (128, 128, 128, 128),
+        "decoder_fusion": "concat",
+        "multiclass_seg": True,
+        "test_nms": 0.85,
+    },
+}
+
+
+@dataclass
+class ModelConfig:
+    """The whole Part-A² model.
+
+    Attributes:
+        variant: ``"anchor"`` (Part-A²-anchor) or ``"free"`` (Part-A²-free).
+        stage_one_only: no stage II (ablation; see the module docstring).
+        use_part_supervision: the part-location branch and loss of stage I.
+        bn_eps / bn_momentum: BatchNorm of the 3D and 2D backbones (OpenPCDet
+            1e-3 / 0.01; short runs may want a larger momentum, e.g. 0.1).
+        backbone / rpn / point_head / anchor_head / free_head / proposal /
+            roi_head: the sub-module settings (``rpn`` and ``anchor_head``
+            are used by the anchor variant only, ``free_head`` by the free
+            one).
+        loss: loss weights.
+    """
+
+    variant: Literal["anchor", "free"] = "anchor"
+    stage_one_only: bool = False
+    use_part_supervision: bool = True
+    bn_eps: float = 1e-3
+    bn_momentum: float = 0.01
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    rpn: RPNConfig = field(default_factory=RPNConfig)
+    point_head: PointHeadConfig = field(default_factory=PointHeadConfig)
+    anchor_head: AnchorHeadConfig = field(default_factory=AnchorHeadConfig)
+    free_head: FreeHeadConfig = field(default_factory=FreeHeadConfig)
+    proposal: ProposalConfig = field(default_factory=ProposalConfig)
+    roi_head: RoIHeadConfig = field(default_factory=RoIHeadConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+
+    def __post_init__(self) -> None:
+        if self.variant not in _VARIANT_DEFAULTS:
+            raise ValueError(f"variant must be 'anchor' or 'free', got {self.variant!r}")
+        d = _VARIANT_DEFAULTS[self.variant]
+        if self.backbone.decoder_channels is None:
+            self.backbone.decoder_channels = d["decoder_channels"]
+        if self.backbone.decoder_fusion is None:
+            self.backbone.decoder_fusion = d["decoder_fusion"]
+        if self.point_head.multiclass_seg is None:
+            self.point_head.multiclass_seg = d["multiclass_seg"]
+        for mode in (self.proposal.train, self.proposal.test):
+            if mode.iou_threshold is None:
+                mode.iou_threshold = d["test_nms"]
+        if self.variant == "free" and not self.point_head.multiclass_seg:
+            raise ValueError("variant 'free' needs point_head.multiclass_seg: true (class per point)")
+        for name, mode in (("train", self.proposal.train), ("test", self.proposal.test)):
+            if mode.pre_max < 1 or mode.post_max < 1:
+                raise ValueError(f"proposal.{name}: pre_max and post_max must be >= 1")
+        if not 0.0 < self.roi_head.fg_fraction <= 1.0:
+            raise ValueError("roi_head.fg_fraction must be in (0, 1]")
+        if min(self.roi_head.pool_size) < 1:
+            raise ValueError("roi_head.pool_size must be positive")
+
+    @property
+    def point_feature_channels(self) -> int:
+        """C of ``PointOutputs.features`` (the last decoder width: 16 anchor, 128 free)."""
+        assert self.backbone.decoder_channels is not None
+        return int(self.backbone.decoder_channels[-1])

@@ -1,0 +1,239 @@
+"""The Part-A² detector: both variants behind one class, built by :func:`build_model`.
+
+Data flow (shape shorthand of ``parta2.structures``)::
+
+    Batch ─ SparseUNet ─ point features (P, C) ─ PointHead ─ PointOutputs (seg, part)
+      │          └ encoder x4 (stride 8)
+      │  anchor: BEVEncoder ─ RPNBackbone2D ─ AnchorHead ─ boxes/scores per anchor ─┐
+      │  free:   FreeHead(point features, seg scores) ─ one box per point ──────────┤
+      │                                                        ProposalLayer (no grad)
+      │                                                              Proposals (B, R)
+      └──────────────── roi_head(points, proposals, batch) ─ Losses | list[Detections]
+
+Stage-II plug-in (``self.roi_head``, an ``nn.Module`` or None). Its interface::
+
+    roi_head(points: PointOutputs, proposals: Proposals, batch: Batch)
+        training -> Losses with roi_score / roi_box / roi_corner set (weighted,
+                    normalised; the other terms None)
+        eval     -> list[Detections], one per frame (boxes, scores, labels,
+                    names, frame_id; point/proposal fields may be left None,
+                    :meth:`PartA2.forward` fills them from stage I)
+
+``proposals`` come from the proposal layer in the module's mode: ``proposal.train``
+(up to 512 RoIs, NMS 0.8) in training, ``proposal.test`` (100, NMS 0.7/0.85)
+in eval. ``points.features`` are the decoder features (C = 16 anchor, 128
+free), ``points.part_locs`` / ``points.seg_scores`` the sigmoid outputs (no
+grad). Points are the voxel centres in ``batch.voxel_coords`` order.
+Without a RoI head (``stage_one_only``, or stage II not built), eval
+detections are the test proposals with score >= ``roi_head.score_threshold``,
+at most ``roi_head.max_detections`` per frame.
+"""
+
+from __future__ import annotations
+
+import importlib
+import warnings
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from parta2.model.anchor_head import AnchorHead
+from parta2.model.backbone import BEVEncoder, NormConfig, RPNBackbone2D, SparseUNet
+from parta2.model.config import ModelConfig
+from parta2.model.free_head import FreeHead
+from parta2.model.point_head import PointHead, PointTargets
+from parta2.model.proposal_layer import ProposalLayer
+from parta2.structures import Batch, Detections, Losses, PointOutputs, Proposals
+
+__all__ = ["PartA2", "StageOneOutput", "build_model"]
+
+
+@dataclass
+class StageOneOutput:
+    """What stage I produces for one batch.
+
+    Attributes:
+        points: per-point predictions (voxel centres).
+        boxes / scores / labels / batch_idx: every stage-I candidate box (one
+            per anchor of every frame, or one per point), (N, 7), (N,), (N,),
+            (N,) — no grad.
+        proposals: the proposal layer's output, or None when not needed
+            (training without a RoI head).
+        losses: stage-I loss terms (training) or None.
+        point_targets: the point targets (training) or None.
+    """
+
+    points: PointOutputs
+    boxes: Tensor
+    scores: Tensor
+    labels: Tensor
+    batch_idx: Tensor
+    proposals: Proposals | None
+    losses: Losses | None
+    point_targets: PointTargets | None
+
+
+class PartA2(nn.Module):
+    """Part-A² net (paper §3); ``forward(batch)`` -> Losses (train) or list[Detections] (eval)."""
+
+    def __init__(self, cfg: ModelConfig, class_names: list[str], roi_head: nn.Module | None = None):
+        super().__init__()
+        if not class_names:
+            raise ValueError("class_names must not be empty")
+        self.cfg = cfg
+        self.class_names = list(class_names)
+        norm = NormConfig(eps=cfg.bn_eps, momentum=cfg.bn_momentum)
+        self.backbone = SparseUNet(cfg.backbone, norm)
+        c = self.backbone.out_channels
+        self.point_head = PointHead(c, len(class_names), cfg.point_head, cfg.use_part_supervision)
+        self.bev: BEVEncoder | None = None
+        self.rpn: RPNBackbone2D | None = None
+        self.anchor_head: AnchorHead | None = None
+        self.free_head: FreeHead | None = None
+        if cfg.variant == "anchor":
+            self.bev = BEVEncoder(cfg.backbone.encoder_channels[-1], cfg.backbone, norm)
+            self.rpn = RPNBackbone2D(self.bev.out_channels, cfg.rpn, norm)
+            self.anchor_head = AnchorHead(self.rpn.out_channels, self.class_names, cfg.anchor_head)
+        else:
+            self.free_head = FreeHead(c, self.class_names, cfg.free_head)
+        self.proposal_layer = ProposalLayer(cfg.proposal)
+        self.roi_head = None if cfg.stage_one_only else roi_head
+
+    # ------------------------------------------------------------------ stage I
+
+    def forward_stage_one(self, batch: Batch, need_proposals: bool | None = None) -> StageOneOutput:
+        """Backbone, point head, proposal head (+ losses in training) and proposals."""
+        cfg = self.cfg
+        if need_proposals is None:
+            need_proposals = (not self.training) or self.roi_head is not None
+        batch_idx = batch.voxel_coords[:, 0].long()
+        unet = self.backbone(batch.voxel_features, batch.voxel_coords, batch.spatial_shape,
+                             batch.batch_size)
+        points = self.point_head(unet.point_features, batch.voxel_centers, batch_idx)
+        targets = None
+        losses = Losses() if self.training else None
+        if self.training:
+            targets = self.point_head.assign_targets(batch.voxel_centers, batch_idx, batch.gt_boxes,
+                                                     batch.gt_labels)
+            l_seg, l_part = self.point_head.loss(points, targets)
+            losses.seg = cfg.loss.seg * l_seg
+            losses.part = None if l_part is None else cfg.loss.part * l_part
+
+        if self.anchor_head is not None:
+            assert self.bev is not None and self.rpn is not None
+            spatial = self.rpn(self.bev(unet.encoded))  # (B, 512, H8, W8)
+            preds = self.anchor_head(spatial)
+            anchors = self.anchor_head.anchors(spatial, batch.point_cloud_range)
+            if self.training:
+                at = self.anchor_head.assign_targets(anchors, batch.gt_boxes, batch.gt_labels)
+                l_cls, l_box, l_dir = self.anchor_head.loss(preds, at, anchors)
+                losses.rpn_cls = cfg.loss.rpn_cls * l_cls
+                losses.rpn_box = cfg.loss.rpn_box * l_box
+                if l_dir is not None:
+                    losses.rpn_dir = cfg.loss.rpn_box * cfg.loss.rpn_dir * l_dir
+            if need_proposals:
+                boxes, probs = self.anchor_head.decode(preds, anchors)  # (B, N, 7), (B, N, K)
+                b, n = boxes.shape[:2]
+                scores, labels = probs.max(dim=-1)
+                boxes, scores, labels = boxes.reshape(-1, 7), scores.reshape(-1), labels.reshape(-1) + 1
+                cand_idx = torch.arange(b, device=boxes.device).repeat_interleave(n)
+        else:
+            assert self.free_head is not None
+            preds = self.free_head(points.features)
+            if self.training:
+                losses.point_box = cfg.loss.point_box * self.free_head.loss(preds, points, targets)
+            if need_proposals:
+                boxes, scores, labels = self.free_head.decode(preds, points)
+                cand_idx = batch_idx
+
+        proposals = None
+        if need_proposals:
+            proposals = self.proposal_layer(boxes, scores, labels, cand_idx, batch.batch_size)
+        else:
+            boxes = scores = labels = cand_idx = batch_idx.new_zeros(0)
+        return StageOneOutput(points=points, boxes=boxes, scores=scores, labels=labels,
+                              batch_idx=cand_idx, proposals=proposals, losses=losses,
+                              point_targets=targets)
+
+    # ------------------------------------------------------------------ full model
+
+    def forward(self, batch: Batch) -> Losses | list[Detections]:
+        s1 = self.forward_stage_one(batch)
+        if self.roi_head is None:
+            if self.training:
+                return s1.losses
+            return self.stage_one_detections(s1, batch)
+        out = self.roi_head(s1.points, s1.proposals, batch)
+        if self.training:
+            merged = s1.losses
+            for name, value in out.terms().items():
+                setattr(merged, name, value)
+            return merged
+        return self.attach_stage_one(out, s1, batch)
+
+    # ------------------------------------------------------------------ eval helpers
+
+    @torch.no_grad()
+    def stage_one_detections(self, s1: StageOneOutput, batch: Batch) -> list[Detections]:
+        """Detections = test proposals above ``roi_head.score_threshold`` (stage-I-only model)."""
+        assert s1.proposals is not None
+        p = s1.proposals
+        thr = self.cfg.roi_head.score_threshold
+        cap = self.cfg.roi_head.max_detections
+        dets = []
+        for b in range(batch.batch_size):
+            keep = p.valid[b] & (p.roi_scores[b] >= thr)
+            idx = torch.nonzero(keep).squeeze(1)[:cap]  # already by descending score
+            dets.append(Detections(
+                boxes=p.rois[b, idx], scores=p.roi_scores[b, idx], labels=p.roi_labels[b, idx],
+                names=self.class_names, frame_id=_frame_id(batch, b),
+            ))
+        return self.attach_stage_one(dets, s1, batch)
+
+    @torch.no_grad()
+    def attach_stage_one(self, dets: list[Detections], s1: StageOneOutput, batch: Batch
+                         ) -> list[Detections]:
+        """Fill each frame's per-point outputs and proposals where the detections leave them None."""
+        pts = s1.points
+        for b, det in enumerate(dets):
+            rows = pts.batch_idx == b
+            if det.point_coords is None:
+                det.point_coords = pts.coords[rows]
+            if det.point_seg_scores is None:
+                det.point_seg_scores = pts.seg_scores[rows]
+            if det.point_part_locs is None:
+                det.point_part_locs = pts.part_locs[rows]
+            if det.proposals is None and s1.proposals is not None:
+                valid = s1.proposals.valid[b]
+                det.proposals = s1.proposals.rois[b][valid]
+                det.proposal_scores = s1.proposals.roi_scores[b][valid]
+            if not det.frame_id:
+                det.frame_id = _frame_id(batch, b)
+        return dets
+
+
+def _frame_id(batch: Batch, b: int) -> str:
+    return batch.frame_ids[b] if b < len(batch.frame_ids) else ""
+
+
+def _build_roi_head(cfg: ModelConfig, class_names: list[str]) -> nn.Module | None:
+    """``parta2.model.roi_head.build_roi_head(cfg, class_names)`` if stage II is built."""
+    try:
+        mod = importlib.import_module("parta2.model.roi_head")
+    except ModuleNotFoundError as exc:
+        if exc.name != "parta2.model.roi_head":
+            raise
+        warnings.warn("parta2.model.roi_head is not built yet: running stage I only", stacklevel=3)
+        return None
+    return mod.build_roi_head(cfg, class_names)
+
+
+def build_model(cfg: ModelConfig, class_names: list[str]) -> PartA2:
+    """The detector of ``cfg`` for ``class_names`` (label k = class_names[k-1]).
+
+    Stage II comes from ``parta2.model.roi_head.build_roi_head(cfg, class_names)``
+    unless ``cfg.stage_one_only``.
+    """
+    roi_head = None if cfg.stage_one_only else _build_roi_head(cfg, class_names)
+    return PartA2(cfg, class_names, roi_head=roi_head)

@@ -1,0 +1,363 @@
+"""RoI-aware point cloud feature pooling (Part-A² paper, Sec. "RoI-aware point cloud
+feature pooling", Eq. 6/7), in plain PyTorch for CPU and CUDA, with autograd to the features.
+
+Each RoI is divided into a fixed ``X x Y x Z`` grid in its canonical frame and the features of
+the points inside the RoI are max- or average-pooled per grid cell. Empty cells stay zero and
+are reported as empty by an occupancy mask, so two proposals over the same points pool
+differently (the point of the paper's operator).
+
+Shapes: R RoIs, N points, C channels, (X, Y, Z) the pooling grid ``out_size``, S = X*Y*Z cells
+per RoI, M (RoI, point) pairs with the point inside the RoI, U occupied (RoI, cell) pairs.
+
+Frames. A RoI is a LiDAR box ``(x, y, z, dx, dy, dz, heading)`` as in DESIGN.md §2: (x, y, z) is
+the geometric centre, dx the length along the heading, heading the yaw about +z, CCW from +x,
+radians. The canonical (local) coordinates of a point p are ``R(-heading) (p - centre)``:
+X' along the heading (dx), Y' along dy, Z' up (dz)::
+
+    lx = (px - x) * cos(h) + (py - y) * sin(h)
+    ly = (py - y) * cos(h) - (px - x) * sin(h)
+    lz =  pz - z
+
+Membership (the test of OpenPCDet's ``roiaware_pool3d_kernel.cu``, ``check_pt_in_box3d``, with
+a centre-based z): a point is in a RoI iff ``|lz| <= dz/2`` and ``|lx| < dx/2 + INSIDE_MARGIN``
+and ``|ly| < dy/2 + INSIDE_MARGIN``. Points on the faces are inside. Non-finite points are in
+no RoI.
+
+Grid cell of an inside point, per axis (evaluated in the geometry dtype, in this order)::
+
+    ix = clamp(floor((lx + dx/2) * X / dx), 0, X - 1)      (same for iy with dy, Y; iz with dz, Z)
+
+So a point exactly on an inner cell border goes to the upper cell (cells are half-open
+``[k, k+1) * dx/X``); a point on the RoI's upper face, or in the margin band beyond it, goes to
+the last cell; a point in the margin band below the lower face goes to cell 0.
+
+Pooling. ``mode='max'``: per cell and channel the maximum feature; the gradient goes to the
+arg-max point only, and among equal maxima to the **lowest point index** (NaN counts as the
+maximum, as in ``torch.amax``). ``mode='avg'``: the mean; the gradient is shared equally among
+the cell's points. ``max_points_per_voxel=K`` keeps only the K lowest-index points of each
+(RoI, cell) (OpenPCDet keeps ``max_pts_each_voxel - 1`` points in index order; ``None`` keeps
+all). No gradient flows to ``rois`` or ``points`` (the cell assignment is piecewise constant).
+
+Work is proportional to the (RoI, point) pairs near RoIs, not R x N x S: points are sorted into
+BEV rows once, each RoI looks up the points of its bounding rectangle row by row
+(``searchsorted``), the exact test runs on those candidates only, and the reduction is a
+scatter over the occupied cells. Only the output itself is R x S x C.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import torch
+
+__all__ = ["INSIDE_MARGIN", "RoIPointPairs", "RoIPoolResult", "roi_point_pairs", "roiaware_pool3d"]
+
+# Tolerance (metres) of the x/y inside test; OpenPCDet roiaware_pool3d_kernel.cu uses 1e-5.
+INSIDE_MARGIN = 1e-5
+# Extra slack (metres) of the candidate prefilter rectangle, so that rounding in the rectangle
+# never drops a point the exact test would keep (the exact test decides membership).
+_PREFILTER_SLACK = 1e-3
+# The BEV row height is the median RoI rectangle height / _ROWS_PER_ROI; columns are _COLS_PER_ROW
+# times finer. Both are only a speed trade-off (fewer rows: more candidates; more: more lookups).
+_ROWS_PER_ROI = 8
+_COLS_PER_ROW = 8
+# Upper bound on rows / columns of the BEV lookup grid (keeps int64 keys far from overflow).
+_MAX_GRID_BINS = 2**20
+
+_MODES = ("max", "avg")
+
+
+class RoIPoolResult(NamedTuple):
+    """Output of :func:`roiaware_pool3d`; unpacks as ``pooled, occupied``.
+
+    pooled: (R, X, Y, Z, C) features' dtype, zero in empty cells.
+    occupied: (R, X, Y, Z) bool, True where at least one point fell into the cell.
+    """
+
+    pooled: torch.Tensor
+    occupied: torch.Tensor
+
+
+class RoIPointPairs(NamedTuple):
+    """Every (RoI, point) pair with the point inside the RoI, and its grid cell.
+
+    roi_index: (M,) int64; point_index: (M,) int64; cell: (M, 3) int64 ``(ix, iy, iz)``.
+    The order of the pairs is unspecified.
+    """
+
+    roi_index: torch.Tensor
+    point_index: torch.Tensor
+    cell: torch.Tensor
+
+
+def roiaware_pool3d(
+    rois: torch.Tensor,
+    points: torch.Tensor,
+    features: torch.Tensor,
+    out_size: int | Sequence[int] = (14, 14, 14),
+    mode: str = "max",
+    max_points_per_voxel: int | None = None,
+) -> RoIPoolResult:
+    """RoI-aware max / average pooling of point features into each RoI's canonical grid.
+
+    Args:
+        rois: (R, 7) float LiDAR boxes ``x, y, z, dx, dy, dz, heading`` (geometric centre);
+            finite, with positive sizes.
+        points: (N, 3) float point coordinates in the LiDAR frame.
+        features: (N, C) float per-point features; the output has their dtype, and gradients
+            flow to them.
+        out_size: ``(X, Y, Z)`` cells along the RoI's dx, dy, dz (an int means a cube).
+        mode: ``'max'`` or ``'avg'``.
+        max_points_per_voxel: keep only this many lowest-index points per (RoI, cell);
+            ``None`` keeps all.
+
+    Returns:
+        :class:`RoIPoolResult` ``(pooled (R, X, Y, Z, C), occupied (R, X, Y, Z) bool)``.
+        Membership, cell and tie rules: see the module docstring.
+
+    Raises:
+        ValueError: naming the offending argument (shape, dtype, device, non-finite or
+            non-positive-size RoIs, bad ``out_size`` / ``mode`` / ``max_points_per_voxel``).
+    """
+    size = _check_out_size(out_size)
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+    if max_points_per_voxel is not None and (
+        isinstance(max_points_per_voxel, bool)
+        or not isinstance(max_points_per_voxel, int)
+        or max_points_per_voxel < 1
+    ):
+        raise ValueError(
+            f"max_points_per_voxel must be a positive int or None, got {max_points_per_voxel!r}"
+        )
+    _check_rois_points(rois, points)
+    if not isinstance(features, torch.Tensor) or features.dim() != 2:
+        raise ValueError(f"features must be an (N, C) tensor, got {_describe(features)}")
+    if features.shape[0] != points.shape[0]:
+        raise ValueError(
+            f"features must have one row per point: features {tuple(features.shape)}, "
+            f"points {tuple(points.shape)}"
+        )
+    if not features.is_floating_point():
+        raise ValueError(f"features must be a floating-point tensor, got {features.dtype}")
+    if features.device != points.device:
+        raise ValueError(f"features are on {features.device}, points on {points.device}")
+
+    num_rois, num_points, channels = rois.shape[0], points.shape[0], features.shape[1]
+    cells_per_roi = size[0] * size[1] * size[2]
+    roi_idx, pt_idx, cell = _inside_pairs(rois, points, size)
+    lin = roi_idx * cells_per_roi + (cell[:, 0] * size[1] + cell[:, 1]) * size[2] + cell[:, 2]
+    if max_points_per_voxel is not None:
+        lin, pt_idx = _keep_first_points(lin, pt_idx, num_points, max_points_per_voxel)
+
+    num_cells = num_rois * cells_per_roi
+    device = features.device
+    occupied = torch.zeros(num_cells, dtype=torch.bool, device=device)  # (R*S,)
+    occupied[lin] = True
+    cell_lin = occupied.nonzero().squeeze(1)  # (U,) occupied cells, ascending
+    compact = torch.empty(num_cells, dtype=torch.long, device=device)
+    compact[cell_lin] = torch.arange(cell_lin.numel(), device=device)
+    cell_id = compact.index_select(0, lin)  # (M,) in [0, U)
+    if mode == "max":
+        pooled_u = _max_pool(features, pt_idx, cell_id, cell_lin.numel())
+    else:
+        pooled_u = _avg_pool(features, pt_idx, cell_id, cell_lin.numel())
+    pooled = features.new_zeros(num_cells, channels)  # (R*S, C)
+    pooled.index_put_((cell_lin,), pooled_u)  # in place: no second R*S*C buffer; autograd-aware
+    return RoIPoolResult(
+        pooled.view(num_rois, *size, channels),  # (R, X, Y, Z, C)
+        occupied.view(num_rois, *size),  # (R, X, Y, Z)
+    )
+
+
+def roi_point_pairs(
+    rois: torch.Tensor, points: torch.Tensor, out_size: int | Sequence[int] = (14, 14, 14)
+) -> RoIPointPairs:
+    """All (RoI, point) pairs with the point inside the RoI, and the point's grid cell.
+
+    rois (R, 7), points (N, 3); the membership and cell rules of :func:`roiaware_pool3d`.
+    """
+    size = _check_out_size(out_size)
+    _check_rois_points(rois, points)
+    return RoIPointPairs(*_inside_pairs(rois, points, size))
+
+
+# --------------------------------------------------------------------------- pooling
+
+
+def _max_pool(features, pt_idx, cell_id, num_occupied):
+    """(U, C) per-cell maxima, differentiable via ``gather`` at the arg-max point."""
+    num_points, channels = features.shape
+    with torch.no_grad():
+        feat = features.detach().index_select(0, pt_idx)  # (M, C)
+        index = cell_id.unsqueeze(1).expand(-1, channels)  # (M, C)
+        vmax = feat.new_zeros(num_occupied, channels).scatter_reduce(
+            0, index, feat, "amax", include_self=False
+        )  # (U, C)
+        is_max = feat == vmax.index_select(0, cell_id)  # (M, C)
+        if bool(torch.isnan(vmax).any()):  # a NaN is the maximum of its cell (as torch.amax)
+            is_max |= torch.isnan(feat)
+        candidate = torch.where(is_max, pt_idx.unsqueeze(1), num_points)  # (M, C)
+        argmax = torch.full(
+            (num_occupied, channels), num_points, dtype=torch.long, device=features.device
+        ).scatter_reduce(0, index, candidate, "amin", include_self=True)  # (U, C)
+    return features.gather(0, argmax)  # (U, C); backward: scatter-add to the arg-max rows
+
+
+def _avg_pool(features, pt_idx, cell_id, num_occupied):
+    """(U, C) per-cell means; backward shares each cell's gradient equally (autograd)."""
+    channels = features.shape[1]
+    feat = features.index_select(0, pt_idx)  # (M, C)
+    total = feat.new_zeros(num_occupied, channels).index_add(0, cell_id, feat)  # (U, C)
+    count = torch.bincount(cell_id, minlength=num_occupied).to(feat.dtype)  # (U,)
+    return total / count.unsqueeze(1)
+
+
+def _keep_first_points(lin, pt_idx, num_points, limit):
+    """Keep the ``limit`` lowest point indices of every linear cell ``lin`` (M,)."""
+    key = lin * max(num_points, 1) + pt_idx
+    key, order = torch.sort(key)
+    lin, pt_idx = lin[order], pt_idx[order]
+    if lin.numel() == 0:
+        return lin, pt_idx
+    new_group = torch.ones_like(lin, dtype=torch.bool)
+    new_group[1:] = lin[1:] != lin[:-1]
+    pos = torch.arange(lin.numel(), device=lin.device)
+    group_start = torch.cummax(torch.where(new_group, pos, 0), dim=0).values
+    keep = (pos - group_start) < limit
+    return lin[keep], pt_idx[keep]
+
+
+# --------------------------------------------------------------------------- membership
+
+
+def _inside_pairs(rois, points, size):
+    """(roi_idx (M,), pt_idx (M,), cell (M, 3)) of the points inside each RoI."""
+    dtype = torch.promote_types(rois.dtype, points.dtype)
+    if dtype in (torch.float16, torch.bfloat16):
+        dtype = torch.float32
+    rois = rois.detach().to(dtype)
+    xyz = points.detach().to(dtype)
+    roi_idx, pt_idx = _candidate_pairs(rois, xyz)
+
+    half = rois[:, 3:6] * 0.5  # (R, 3)
+    per_roi = torch.stack(
+        [rois[:, 0], rois[:, 1], rois[:, 2], torch.cos(rois[:, 6]), torch.sin(rois[:, 6]),
+         half[:, 0], half[:, 1], half[:, 2], rois[:, 3], rois[:, 4], rois[:, 5]]
+    )  # (11, R)
+    cx, cy, cz, cos, sin, hx, hy, hz, dx, dy, dz = per_roi.index_select(1, roi_idx)  # (M',) each
+    px, py, pz = xyz.t().contiguous().index_select(1, pt_idx)  # (M',) each
+    sx, sy = px - cx, py - cy
+    lx = sx * cos + sy * sin
+    ly = sy * cos - sx * sin
+    lz = pz - cz
+    inside = (lz.abs() <= hz) & (lx.abs() < hx + INSIDE_MARGIN) & (ly.abs() < hy + INSIDE_MARGIN)
+    keep = inside.nonzero().squeeze(1)  # (M,)
+    rows = [roi_idx, pt_idx]
+    for local, h, extent, n in ((lx, hx, dx, size[0]), (ly, hy, dy, size[1]), (lz, hz, dz, size[2])):
+        rows.append(torch.floor((local + h) * n / extent).long().clamp_(0, n - 1))
+    out = torch.stack(rows).index_select(1, keep)  # (5, M): roi, point, ix, iy, iz
+    return out[0], out[1], out[2:].t()  # (M,), (M,), (M, 3)
+
+
+def _candidate_pairs(rois, xyz):
+    """A superset of the inside (roi_idx, pt_idx) pairs, found through a BEV row lookup.
+
+    Points inside the union of the RoIs' bounding boxes are sorted by the key
+    ``row * ncols + col`` of a fine BEV grid; each RoI's bounding rectangle then covers, per
+    row, one contiguous run of that order, found by ``searchsorted``. Rows and columns are
+    computed by monotone floor maps, so the lookup never misses a point of the rectangle.
+    """
+    device = xyz.device
+    empty = torch.zeros(0, dtype=torch.long, device=device)
+    if rois.shape[0] == 0 or xyz.shape[0] == 0:
+        return empty, empty
+    cos, sin = torch.cos(rois[:, 6]).abs(), torch.sin(rois[:, 6]).abs()
+    hx = rois[:, 3] * 0.5 + INSIDE_MARGIN
+    hy = rois[:, 4] * 0.5 + INSIDE_MARGIN
+    ex = cos * hx + sin * hy + _PREFILTER_SLACK  # (R,) half extents of the BEV rectangle
+    ey = sin * hx + cos * hy + _PREFILTER_SLACK
+    ez = rois[:, 5] * 0.5 + _PREFILTER_SLACK
+    x0, x1 = rois[:, 0] - ex, rois[:, 0] + ex
+    y0, y1 = rois[:, 1] - ey, rois[:, 1] + ey
+    z0, z1 = rois[:, 2] - ez, rois[:, 2] + ez
+    ux0, ux1, uy0, uy1 = x0.min(), x1.max(), y0.min(), y1.max()
+    near = (
+        (xyz[:, 0] >= ux0) & (xyz[:, 0] <= ux1) & (xyz[:, 1] >= uy0) & (xyz[:, 1] <= uy1)
+        & (xyz[:, 2] >= z0.min()) & (xyz[:, 2] <= z1.max())
+    )  # (N,) also False for non-finite points
+    near_idx = near.nonzero().squeeze(1)  # (N',)
+    if near_idx.numel() == 0:
+        return empty, empty
+    row_h = torch.maximum(torch.median(2.0 * ey) / _ROWS_PER_ROI, (uy1 - uy0) / _MAX_GRID_BINS)
+    col_w = torch.maximum(row_h / _COLS_PER_ROW, (ux1 - ux0) / _MAX_GRID_BINS)
+    ncols = torch.floor((ux1 - ux0) / col_w).long() + 2
+
+    def row_of(y):
+        return torch.floor((y - uy0) / row_h).long()
+
+    def col_of(x):
+        return torch.floor((x - ux0) / col_w).long()
+
+    p = xyz.index_select(0, near_idx)
+    key = row_of(p[:, 1]) * ncols + col_of(p[:, 0])  # (N',)
+    key, order = torch.sort(key)
+
+    r0, r1 = row_of(y0), row_of(y1)  # (R,) first and last row of each rectangle
+    c0, c1 = col_of(x0), col_of(x1)
+    nrows = r1 - r0 + 1
+    run_roi = torch.repeat_interleave(torch.arange(rois.shape[0], device=device), nrows)  # (Q,)
+    run_row = r0.index_select(0, run_roi) + _ragged_arange(nrows)  # (Q,)
+    lo = torch.searchsorted(key, run_row * ncols + c0.index_select(0, run_roi))
+    hi = torch.searchsorted(key, run_row * ncols + c1.index_select(0, run_roi), right=True)
+    count = hi - lo  # (Q,) candidates per (RoI, row) run
+    roi_idx = torch.repeat_interleave(run_roi, count)  # (M',)
+    pos = torch.repeat_interleave(lo, count) + _ragged_arange(count)
+    return roi_idx, near_idx.index_select(0, order.index_select(0, pos))
+
+
+def _ragged_arange(counts):
+    """Concatenation of ``arange(c)`` for c in counts (1-D int64)."""
+    total = int(counts.sum())
+    starts = torch.cumsum(counts, 0) - counts
+    return torch.arange(total, device=counts.device) - torch.repeat_interleave(starts, counts)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _describe(x) -> str:
+    if isinstance(x, torch.Tensor):
+        return f"tensor of shape {tuple(x.shape)}"
+    return type(x).__name__
+
+
+def _check_out_size(out_size) -> tuple[int, int, int]:
+    if isinstance(out_size, int) and not isinstance(out_size, bool):
+        out_size = (out_size,) * 3
+    if (
+        not isinstance(out_size, Sequence)
+        or len(out_size) != 3
+        or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in out_size)
+    ):
+        raise ValueError(f"out_size must be a positive int or three positive ints, got {out_size!r}")
+    return tuple(int(n) for n in out_size)
+
+
+def _check_rois_points(rois, points) -> None:
+    if not isinstance(rois, torch.Tensor) or rois.dim() != 2 or rois.shape[1] != 7:
+        raise ValueError(f"rois must be an (R, 7) tensor, got {_describe(rois)}")
+    if not rois.is_floating_point():
+        raise ValueError(f"rois must be a floating-point tensor, got {rois.dtype}")
+    if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be an (N, 3) tensor, got {_describe(points)}")
+    if not points.is_floating_point():
+        raise ValueError(f"points must be a floating-point tensor, got {points.dtype}")
+    if rois.device != points.device:
+        raise ValueError(f"rois are on {rois.device}, points on {points.device}")
+    if rois.shape[0]:
+        if not bool(torch.isfinite(rois).all()):
+            raise ValueError("rois must be finite (found NaN or inf)")
+        if not bool((rois[:, 3:6] > 0).all()):
+            raise ValueError("rois must have positive sizes dx, dy, dz (found a size <= 0)")

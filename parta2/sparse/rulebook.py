@@ -1,0 +1,321 @@
+"""Rulebooks: which input site feeds which output site through which kernel offset.
+
+Shapes: N input sites, M output sites, K = kz * ky * kx kernel offsets, P pairs.
+
+Kernel offset ``k = (iz * ky + iy) * kx + ix`` is the weight slice
+``weight[:, iz, iy, ix, :]`` (layout in :mod:`parta2.sparse.modules`).
+
+* Submanifold (``SubMConv3d``): outputs = inputs; input ``j`` feeds output ``i``
+  through offset ``k`` when ``coord_j = coord_i + (iz, iy, ix) - kernel // 2``.
+  Found by ``torch.searchsorted`` over the sorted linear keys of the sites, one
+  search per (iz, iy) row of the kernel: the sites at ``x - kx//2 ... x + kx//2``
+  are consecutive in key order, so the kx neighbours of a row are read off by
+  walking from the search position (a loop over kx, not over sites). For odd
+  kernels only the offsets before the centre are searched; the others are the
+  same pairs mirrored. The centre offset (every site to itself) is not listed
+  (``identity_offset``): the convolution applies it as one dense matmul.
+* Strided (``SparseConv3d``, ``SparseMaxPool3d``): input at ``c`` feeds output
+  ``o = (c + padding - (iz, iy, ix)) / stride`` when that is integral and inside
+  the output grid; the output sites are the ``torch.unique`` (sorted by
+  ``(b, z, y, x)``) of all such ``o`` -- exactly the dense receptive field of the
+  active inputs.
+
+Pairs are grouped by offset and every group is padded with sentinel rows
+(``num_in`` / ``num_out``: a zero row appended by the kernels) to a multiple of
+``chunk`` rows, so that weight gradients reduce over fixed-size chunks in a
+fixed order (thread-count independent; see :mod:`parta2.sparse.functional`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+
+from .tensor import SparseTensor
+
+__all__ = ["Rulebook", "triple", "subm_rulebook", "conv_rulebook"]
+
+# Rows per weight-gradient chunk: GEMM reductions of <= 256 rows are never split across
+# threads by MKL (measured: splits start between 432 and 864), so each chunk's partial sum is
+# bitwise the same for any thread count. Small rulebooks use smaller chunks (less padding).
+MAX_CHUNK = 256
+MIN_CHUNK = 16
+
+
+def triple(value: int | Sequence[int], name: str) -> tuple[int, int, int]:
+    """``k`` or ``(kz, ky, kx)`` -> a 3-tuple of ints."""
+    if isinstance(value, int):
+        return (value, value, value)
+    out = tuple(int(v) for v in value)
+    if len(out) != 3:
+        raise ValueError(f"{name} must be an int or 3 ints (z, y, x), got {value!r}")
+    return out  # type: ignore[return-value]
+
+
+@dataclass
+class Rulebook:
+    """Input/output row pairs of one sparse convolution, grouped by kernel offset.
+
+    Attributes:
+        in_rows: (P,) int64 input row of each pair; padding pairs hold ``num_in``.
+        out_rows: (P,) int64 output row of each pair; padding pairs hold ``num_out``.
+        segments: ``(offset, start, stop)`` per non-empty offset group (``stop - start`` is a
+            multiple of ``chunk``); Python ints.
+        chunk: rows per weight-gradient chunk.
+        chunk_offsets: (P // chunk,) int64 kernel offset of each chunk.
+        num_in, num_out: N and M.
+        kernel_size: ``(kz, ky, kx)``.
+        identity_offset: offset that maps every site to itself and is *not* listed (submanifold
+            convolutions, N == M), or ``None``.
+    """
+
+    in_rows: torch.Tensor
+    out_rows: torch.Tensor
+    segments: list[tuple[int, int, int]]
+    chunk: int
+    chunk_offsets: torch.Tensor
+    num_in: int
+    num_out: int
+    kernel_size: tuple[int, int, int]
+    identity_offset: int | None = None
+    _groups: dict = field(default_factory=dict, repr=False)
+    _tables: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def kernel_volume(self) -> int:
+        kz, ky, kx = self.kernel_size
+        return kz * ky * kx
+
+    @property
+    def num_pairs(self) -> int:
+        """Listed pairs including padding (the identity offset not counted)."""
+        return self.in_rows.numel()
+
+    def transposed(self) -> Rulebook:
+        """The rulebook of the inverse convolution: every pair reversed (M inputs, N outputs)."""
+        if self.identity_offset is not None:
+            raise ValueError("a submanifold rulebook has no inverse")
+        return Rulebook(self.out_rows, self.in_rows, self.segments, self.chunk,
+                        self.chunk_offsets, self.num_out, self.num_in, self.kernel_size)
+
+    def groups(self, max_rows: int) -> list[tuple[int, int, list[tuple[int, int, int]]]]:
+        """Consecutive segments packed into row groups of <= ``max_rows`` rows (one segment may
+        exceed it): ``(start, stop, [(offset, a, b) relative to start])``."""
+        cached = self._groups.get(max_rows)
+        if cached is not None:
+            return cached
+        out: list = []
+        cur: list = []
+        g_start = g_stop = 0
+        for off, s, e in self.segments:
+            if cur and e - g_start > max_rows:
+                out.append((g_start, g_stop, cur))
+                cur = []
+            if not cur:
+                g_start = s
+            cur.append((off, s - g_start, e - g_start))
+            g_stop = e
+        if cur:
+            out.append((g_start, g_stop, cur))
+        self._groups[max_rows] = out
+        return out
+
+    def neighbour_table(self) -> torch.Tensor:
+        """(M, K) int64: input row feeding output ``m`` through offset ``k``, else ``num_in``.
+
+        Strided rulebooks only (at most one input per output and offset)."""
+        table = self._tables.get("nbr")
+        if table is None:
+            k = self.kernel_volume
+            offsets = self.chunk_offsets.repeat_interleave(self.chunk)  # (P,)
+            table = torch.full(((self.num_out + 1) * k,), self.num_in, dtype=torch.int64,
+                               device=self.in_rows.device)
+            # Padding pairs all write num_in into the sentinel row num_out: deterministic.
+            table.index_put_((self.out_rows * k + offsets,), self.in_rows)
+            table = table.view(self.num_out + 1, k)[: self.num_out]
+            self._tables["nbr"] = table
+        return table
+
+
+def _choose_chunk(counts: list[int]) -> int:
+    nonzero = [c for c in counts if c > 0]
+    if not nonzero:
+        return MIN_CHUNK
+    mean = sum(nonzero) / len(nonzero)
+    chunk = MIN_CHUNK
+    while chunk < MAX_CHUNK and chunk < mean:
+        chunk *= 2
+    return chunk
+
+
+def _assemble(seg: torch.Tensor, rows_in: torch.Tensor, rows_out: torch.Tensor,
+              seg_offsets: list[int], num_in: int, num_out: int,
+              kernel_size: tuple[int, int, int], identity_offset: int | None) -> Rulebook:
+    """Pack pairs (sorted by segment id ``seg``) into chunk-padded offset groups."""
+    device = rows_in.device
+    num_seg = len(seg_offsets)
+    counts_t = torch.bincount(seg, minlength=num_seg)
+    counts = counts_t.tolist()
+    chunk = _choose_chunk(counts)
+    padded = [(c + chunk - 1) // chunk * chunk for c in counts]
+    segments, chunk_off, pstarts = [], [], []
+    pos = 0
+    for s_id, (c, p) in enumerate(zip(counts, padded)):
+        pstarts.append(pos)
+        if c:
+            segments.append((seg_offsets[s_id], pos, pos + p))
+            chunk_off += [seg_offsets[s_id]] * (p // chunk)
+        pos += p
+    total = pos
+    cstart = torch.cumsum(counts_t, 0) - counts_t  # (S,) first pair of each segment
+    pstart = torch.tensor(pstarts, dtype=torch.int64, device=device)
+    rank = torch.arange(seg.numel(), device=device) - cstart[seg]
+    dest = pstart[seg] + rank
+    in_rows = torch.full((total,), num_in, dtype=torch.int64, device=device)
+    out_rows = torch.full((total,), num_out, dtype=torch.int64, device=device)
+    in_rows[dest] = rows_in
+    out_rows[dest] = rows_out
+    return Rulebook(in_rows, out_rows, segments, chunk,
+                    torch.tensor(chunk_off, dtype=torch.int64, device=device),
+                    num_in, num_out, kernel_size, identity_offset)
+
+
+def _coords(x: SparseTensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N,) batch and (N, 3) zyx int64 coordinates, range-checked once per index set."""
+    idx = x.indices.long()
+    if not x._site_tables.get("checked"):
+        if idx.numel():
+            lo = idx.amin(0)
+            hi = idx.amax(0)
+            limits = (x.batch_size, *x.spatial_shape)
+            if bool((lo < 0).any()) or any(int(h) >= m for h, m in zip(hi.tolist(), limits)):
+                raise ValueError(
+                    f"indices out of range: min {lo.tolist()}, max {hi.tolist()} for "
+                    f"batch_size {x.batch_size} and spatial_shape {x.spatial_shape}"
+                )
+        x._site_tables["checked"] = True
+    return idx[:, 0], idx[:, 1:]
+
+
+def _site_keys(x: SparseTensor, pad: tuple[int, int, int]):
+    """Linear keys of the sites in a grid padded by ``pad`` on both sides of each axis.
+
+    Returns ``(keys (N,), sorted_keys (N,), order (N,), (Dp, Hp, Wp))``; cached on ``x``.
+    Neighbour queries up to ``pad`` away land on padding cells (never active), so they need
+    no bounds check."""
+    cached = x._site_tables.get(pad)
+    if cached is not None:
+        return cached
+    b, c = _coords(x)
+    dp, hp, wp = (s + 2 * p for s, p in zip(x.spatial_shape, pad))
+    keys = ((b * dp + c[:, 0] + pad[0]) * hp + c[:, 1] + pad[1]) * wp + c[:, 2] + pad[2]
+    sorted_keys, order = torch.sort(keys)
+    if sorted_keys.numel() > 1 and bool((sorted_keys[1:] == sorted_keys[:-1]).any()):
+        raise ValueError("duplicate site indices: every (b, z, y, x) must be unique")
+    cached = (keys, sorted_keys, order, (dp, hp, wp))
+    x._site_tables[pad] = cached
+    return cached
+
+
+def subm_rulebook(x: SparseTensor, kernel_size: tuple[int, int, int]) -> Rulebook:
+    """Rulebook of a submanifold convolution on the sites of ``x`` (outputs = inputs)."""
+    kz, ky, kx = kernel_size
+    n = x.indices.shape[0]
+    k_vol = kz * ky * kx
+    half = (kz // 2, ky // 2, kx // 2)
+    centre = (half[0] * ky + half[1]) * kx + half[2]
+    odd = kz % 2 == 1 and ky % 2 == 1 and kx % 2 == 1
+    device = x.indices.device
+    if n == 0 or k_vol == 1:
+        empty = torch.zeros(0, dtype=torch.int64, device=device)
+        return Rulebook(empty, empty, [], MIN_CHUNK, empty, n, n, kernel_size, centre)
+    keys, sorted_keys, order, (_, hp, wp) = _site_keys(x, half)
+
+    # Kernel rows (iz, iy) to search, with the number of x offsets used from each.
+    rows: list[tuple[int, int, int]] = []
+    for iz in range(kz):
+        for iy in range(ky):
+            base = (iz * ky + iy) * kx
+            width = kx if not odd else min(kx, centre - base)
+            if width > 0:
+                rows.append((iz, iy, width))
+    row_delta = torch.tensor(
+        [((iz - half[0]) * hp + (iy - half[1])) * wp - half[2] for iz, iy, _ in rows],
+        dtype=torch.int64, device=device)
+    query = keys[None, :] + row_delta[:, None]  # (R, N): key of the first x neighbour
+    pos = torch.searchsorted(sorted_keys, query)
+    found = torch.full((len(rows), kx, n), -1, dtype=torch.int64, device=device)
+    taken = torch.zeros_like(pos)
+    widths = torch.tensor([w for _, _, w in rows], device=device)
+    flat_sorted = sorted_keys
+    for j in range(kx):
+        cand = (pos + taken).clamp_(max=n - 1)
+        hit = flat_sorted.index_select(0, cand.view(-1)).view_as(cand) == query + j
+        hit &= (widths > j)[:, None]
+        found[:, j] = torch.where(hit, order.index_select(0, cand.view(-1)).view_as(cand), -1)
+        taken += hit
+    offsets = [(iz * ky + iy) * kx + j for iz, iy, _ in rows for j in range(kx)]
+    found = found.view(len(rows) * kx, n)
+    if not odd:
+        # The centre offset was searched too (every site finds itself): drop it.
+        found[offsets.index(centre)] = -1
+    nz = (found >= 0).nonzero()  # (P, 2): (searched offset, output row), sorted
+    seg, out_row = nz[:, 0], nz[:, 1]
+    in_row = found.view(-1).index_select(0, seg * n + out_row)
+    seg_offsets = list(offsets)
+    if odd:
+        # Offset k pairs (j -> i) are offset K-1-k pairs (i -> j).
+        seg = torch.cat([seg, seg + len(offsets)])
+        in_row, out_row = torch.cat([in_row, out_row]), torch.cat([out_row, in_row])
+        seg_offsets += [k_vol - 1 - k for k in offsets]
+    return _assemble(seg, in_row, out_row, seg_offsets, n, n, kernel_size, centre)
+
+
+def conv_output_shape(spatial_shape, kernel_size, stride, padding) -> tuple[int, int, int]:
+    """Dense output grid of a convolution: ``(S + 2p - k) // s + 1`` per axis."""
+    out = tuple((s + 2 * p - k) // st + 1
+                for s, k, st, p in zip(spatial_shape, kernel_size, stride, padding))
+    if min(out) < 1:
+        raise ValueError(
+            f"kernel {kernel_size}, stride {stride}, padding {padding} leave no output "
+            f"for spatial_shape {tuple(spatial_shape)}"
+        )
+    return out  # type: ignore[return-value]
+
+
+def conv_rulebook(x: SparseTensor, kernel_size, stride, padding):
+    """Rulebook, output indices (M, 4) (sorted by (b, z, y, x), dtype of ``x.indices``) and
+    output spatial shape of a strided sparse convolution or pooling on ``x``."""
+    out_shape = conv_output_shape(x.spatial_shape, kernel_size, stride, padding)
+    n = x.indices.shape[0]
+    k_vol = kernel_size[0] * kernel_size[1] * kernel_size[2]
+    device = x.indices.device
+    b, c = _coords(x)
+    outs, valids = [], []
+    for d in range(3):
+        t = c[:, d, None] + padding[d] - torch.arange(kernel_size[d], device=device)[None]
+        o = torch.div(t, stride[d], rounding_mode="floor")  # (N, k_d)
+        valids.append((t >= 0) & (t - o * stride[d] == 0) & (o < out_shape[d]))
+        outs.append(o)
+    oz, oy, ox = out_shape
+    kz, ky, kx = kernel_size
+    key = ((b[:, None] * oz + outs[0]) * (oy * ox))[:, :, None, None] \
+        + (outs[1] * ox)[:, None, :, None] + outs[2][:, None, None, :]
+    valid = valids[0][:, :, None, None] & valids[1][:, None, :, None] & valids[2][:, None, None, :]
+    key, valid = key.reshape(n, k_vol), valid.reshape(n, k_vol)
+    nz = valid.t().nonzero()  # (P, 2): (offset, input row), sorted
+    seg, in_row = nz[:, 0], nz[:, 1]
+    pair_key = key.view(-1).index_select(0, in_row * k_vol + seg)
+    out_keys, out_row = torch.unique(pair_key, sorted=True, return_inverse=True)
+    plane = oy * ox
+    batch = torch.div(out_keys, oz * plane, rounding_mode="floor")
+    rem = out_keys - batch * (oz * plane)
+    z = torch.div(rem, plane, rounding_mode="floor")
+    rem = rem - z * plane
+    y = torch.div(rem, ox, rounding_mode="floor")
+    out_indices = torch.stack([batch, z, y, rem - y * ox], 1).to(x.indices.dtype)
+    rb = _assemble(seg, in_row, out_row, list(range(k_vol)), n, out_keys.numel(),
+                   kernel_size, None)
+    return rb, out_indices, out_shape

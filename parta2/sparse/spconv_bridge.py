@@ -1,0 +1,94 @@
+"""Run parta2.sparse modules through spconv 2.x with the modules' own parameters.
+
+Each module gets a lazily built spconv twin (kept out of ``state_dict``) whose
+``weight`` / ``bias`` *are* the module's parameters, so gradients land on the
+parta2 module. spconv's rulebooks are kept in ``indice_dict["__spconv__"]`` of the
+parta2 ``SparseTensor`` chain, so ``indice_key`` sharing works as in spconv.
+Used only for CUDA tensors (see :mod:`parta2.sparse.backend`).
+"""
+
+from __future__ import annotations
+
+from .modules import (
+    SPCONV_DICT_KEY,
+    SparseConv3d,
+    SparseInverseConv3d,
+    SparseMaxPool3d,
+    SubMConv3d,
+)
+from .tensor import SparseTensor
+
+__all__ = ["to_spconv", "from_spconv", "spconv_forward"]
+
+
+def to_spconv(x: SparseTensor):
+    """A ``spconv.pytorch.SparseConvTensor`` view of ``x`` (int32 indices)."""
+    import spconv.pytorch as spc
+
+    shared = x.indice_dict.setdefault(SPCONV_DICT_KEY, {})
+    return spc.SparseConvTensor(x.features, x.indices.int(), list(x.spatial_shape),
+                                x.batch_size, indice_dict=shared)
+
+
+def from_spconv(t, indice_dict: dict | None = None) -> SparseTensor:
+    """A parta2 ``SparseTensor`` of a spconv tensor (``indice_dict``: the chain to join)."""
+    return SparseTensor(t.features, t.indices, t.spatial_shape, t.batch_size, indice_dict)
+
+
+def _make_twin(module):
+    import spconv.pytorch as spc
+
+    if isinstance(module, SparseMaxPool3d):
+        return spc.SparseMaxPool3d(module.kernel_size, module.stride, module.padding,
+                                   indice_key=module.indice_key)
+    bias = module.bias is not None
+    if isinstance(module, SubMConv3d):
+        twin = spc.SubMConv3d(module.in_channels, module.out_channels, module.kernel_size,
+                              bias=bias, indice_key=module.indice_key)
+    elif isinstance(module, SparseInverseConv3d):
+        twin = spc.SparseInverseConv3d(module.in_channels, module.out_channels,
+                                       module.kernel_size, indice_key=module.indice_key,
+                                       bias=bias)
+    elif isinstance(module, SparseConv3d):
+        twin = spc.SparseConv3d(module.in_channels, module.out_channels, module.kernel_size,
+                                stride=module.stride, padding=module.padding, bias=bias,
+                                indice_key=module.indice_key)
+    else:  # pragma: no cover - only the classes above dispatch here
+        raise TypeError(type(module).__name__)
+    if tuple(twin.weight.shape) != tuple(module.weight.shape):
+        raise RuntimeError(f"spconv weight layout {tuple(twin.weight.shape)} differs from "
+                           f"parta2's {tuple(module.weight.shape)}")
+    return twin
+
+
+def _twin(module):
+    twin = module.__dict__.get("_spconv_twin")
+    if twin is None:
+        twin = _make_twin(module)
+        module.__dict__["_spconv_twin"] = twin
+    if not isinstance(module, SparseMaxPool3d):
+        twin.weight = module.weight
+        if module.bias is not None:
+            twin.bias = module.bias
+    twin.train(module.training)
+    return twin
+
+
+def spconv_forward(module, x: SparseTensor) -> SparseTensor:
+    """``module(x)`` computed by spconv."""
+    out = _twin(module)(to_spconv(x))
+    if isinstance(module, SubMConv3d):
+        return x.replace_feature(out.features)
+    indices = out.indices.to(x.indices.dtype) if out.indices.dtype != x.indices.dtype \
+        else out.indices
+    return SparseTensor(out.features, indices, out.spatial_shape, out.batch_size, x.indice_dict)
+
+
+def spconv_version() -> str | None:
+    """Installed spconv version, or ``None``."""
+    try:
+        import spconv
+    except Exception:  # pragma: no cover - environment dependent
+        return None
+    return getattr(spconv, "__version__", "unknown")
+
