@@ -12,7 +12,8 @@ Cases (median wall time of 5 runs after one warm-up, milliseconds):
 
 Each case runs with torch's default intra-op thread count and with one thread
 (``*_1thread``): on a shared machine the 2-thread pool can be much slower than
-one thread. Usage: ``.venv/bin/python benchmarks/bench_geometry.py``;
+one thread. Besides wall time, the process CPU time (``*_cpu_ms``) is
+recorded: with one thread it is what the wall time would be on an idle core. Usage: ``.venv/bin/python benchmarks/bench_geometry.py``;
 ``main()`` returns the figures as a dict for ``benchmarks/run_all.py``.
 """
 
@@ -53,14 +54,16 @@ def clustered_proposals(n: int, objects: int, gen: torch.Generator) -> tuple[tor
     return b, torch.rand(n, generator=gen)
 
 
-def _median_ms(fn) -> float:
-    fn()  # warm-up
-    times = []
+def _median_ms(fn) -> tuple[float, float]:
+    """Median wall and process-CPU milliseconds of ``RUNS`` calls after a warm-up."""
+    fn()
+    wall, cpu = [], []
     for _ in range(RUNS):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+        wall.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def main() -> dict:
@@ -79,15 +82,20 @@ def main() -> dict:
     for suffix, n_threads in (("", threads), ("_1thread", 1)):
         torch.set_num_threads(n_threads)
         for name, fn in cases.items():
-            results[f"{name}{suffix}_ms"] = round(_median_ms(fn), 2)
+            wall, cpu = _median_ms(fn)
+            results[f"{name}{suffix}_ms"] = round(wall, 2)
+            results[f"{name}{suffix}_cpu_ms"] = round(cpu, 2)
     torch.set_num_threads(threads)
     results["torch_threads"] = threads
     results["nms_kept"] = int(cases["nms_9000_keep512"]().numel())
     results["iou_nonzero_pairs"] = int((cases["iou_3d_2000x2000"]() > 0).sum())
     print(f"geometry benchmark (median of {RUNS} runs, torch {torch.__version__}, {threads} threads)")
     for name, target in TARGETS_MS.items():
-        ms, ms1 = results[f"{name}_ms"], results[f"{name}_1thread_ms"]
-        print(f"  {name:28s} {ms:9.1f} ms  (1 thread {ms1:9.1f} ms)  target < {target:.0f} ms")
+        ms, ms1, cpu1 = results[f"{name}_ms"], results[f"{name}_1thread_ms"], results[f"{name}_1thread_cpu_ms"]
+        print(
+            f"  {name:26s} {ms:8.1f} ms | 1 thread {ms1:8.1f} ms wall, {cpu1:8.1f} ms cpu"
+            f" | target < {target:.0f} ms"
+        )
     print(f"  nms kept {results['nms_kept']}, nonzero 3D IoU pairs {results['iou_nonzero_pairs']}")
     return results
 

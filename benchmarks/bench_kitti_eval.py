@@ -90,14 +90,16 @@ def make_case(frames: int = FRAMES, seed: int = 0):
     return gts, dets
 
 
-def _time(fn, repeat: int) -> tuple[float, list[float], object]:
+def _time(fn, repeat: int) -> tuple[float, list[float], float, object]:
+    """(median wall s, wall times, median CPU s of this process, last result)."""
     out = fn()  # warm-up
-    times = []
+    times, cpu = [], []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         times.append(time.perf_counter() - t)
-    return statistics.median(times), times, out
+        cpu.append(time.process_time() - c)
+    return statistics.median(times), times, statistics.median(cpu), out
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -117,21 +119,24 @@ def main(argv: list[str] | None = None) -> dict:
         for i, (g, d) in enumerate(zip(gts, dets)):
             write_label(gt_dir / f"{i:06d}.txt", g, precision=2)
             write_label(det_dir / f"{i:06d}.txt", d, precision=4)
-        folders_s, folders_all, result = _time(lambda: evaluate_folders(gt_dir, det_dir),
-                                                args.repeat)
-    memory_s, memory_all, _ = _time(lambda: evaluate(gts, dets), args.repeat)
+        folders_s, folders_all, folders_cpu, result = _time(
+            lambda: evaluate_folders(gt_dir, det_dir), args.repeat)
+    memory_s, memory_all, memory_cpu, _ = _time(lambda: evaluate(gts, dets), args.repeat)
     print(format_table(result))
-    print(f"evaluate_folders (read + metric): median {folders_s:.2f} s of "
-          f"{', '.join(f'{x:.2f}' for x in folders_all)}")
-    print(f"evaluate (in memory):            median {memory_s:.2f} s of "
-          f"{', '.join(f'{x:.2f}' for x in memory_all)}")
+    print(f"evaluate_folders (read + metric): median {folders_s:.2f} s wall "
+          f"({', '.join(f'{x:.2f}' for x in folders_all)}), {folders_cpu:.2f} s CPU")
+    print(f"evaluate (in memory):            median {memory_s:.2f} s wall "
+          f"({', '.join(f'{x:.2f}' for x in memory_all)}), {memory_cpu:.2f} s CPU")
+    print("(wall times on a shared machine are noisy; CPU time counts every thread)")
     print(f"target < {TARGET_S:.0f} s: {'met' if folders_s < TARGET_S else 'NOT met'}")
     return {
         "frames": args.frames,
         "gt per frame": round(n_gt / args.frames, 2),
         "detections per frame": round(n_det / args.frames, 2),
         "evaluate_folders end to end (s)": round(folders_s, 3),
+        "evaluate_folders CPU (s)": round(folders_cpu, 3),
         "evaluate in memory (s)": round(memory_s, 3),
+        "evaluate in memory CPU (s)": round(memory_cpu, 3),
         "Car 3d R40 moderate": round(result["Car"]["AP_R40"]["3d"][1], 4),
     }
 

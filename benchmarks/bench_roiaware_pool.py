@@ -109,17 +109,17 @@ def _max_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def _median_ms(fn, device, repeat: int, warmup: int = 2) -> float:
+def _median_ms(fn, device, repeat: int, warmup: int = 2, clock=time.perf_counter) -> float:
     times = []
     for i in range(warmup + repeat):
         if device.type == "cuda":
             torch.cuda.synchronize(device)
-        start = time.perf_counter()
+        start = clock()
         fn()
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         if i >= warmup:
-            times.append((time.perf_counter() - start) * 1e3)
+            times.append((clock() - start) * 1e3)
     return statistics.median(times)
 
 
@@ -182,6 +182,10 @@ def main(device: str = "cpu", repeat: int = 5) -> dict:
             result[f"{mode} forward+backward ms{suffix}"] = _median_ms(
                 forward_backward, dev, repeat
             )
+            if num_threads == 1:  # CPU time of one thread: little affected by other load
+                result[f"{mode} forward CPU-time ms{suffix}"] = _median_ms(
+                    forward, dev, repeat, clock=time.process_time
+                )
     torch.set_num_threads(threads)
     pooled, occupied = roiaware_pool3d(rois, points, features, OUT_SIZE, "max")
     result["occupied cells"] = int(occupied.sum())

@@ -45,7 +45,7 @@ from parta2.eval.kitti_match import (
 from parta2.eval.kitti_overlap import (
     camera_to_geometry_boxes,
     image_overlap_aligned,
-    pair_overlaps,
+    pair_overlaps_bev_3d,
     same_frame_pairs,
 )
 
@@ -86,7 +86,7 @@ class _Annos:
 
     Attributes: ``frame (N,) int64``, ``name (N,)`` lower-case str,
     ``truncated, occluded, alpha, score (N,) float64``, ``bbox (N,4)``,
-    ``cam (N,7)`` camera box ``x, y, z, h, w, l, ry``.
+    ``cam (N,7)`` camera box ``x, y, z, h, w, l, ry``, ``code (N,)`` class index.
     """
 
     def __init__(self, frame, name, values: np.ndarray):
@@ -97,10 +97,12 @@ class _Annos:
         self.bbox = v[:, 3:7]
         self.cam = np.concatenate([v[:, 10:13], v[:, 7:10], v[:, 13:14]], axis=1)
         self.score = v[:, 14]
+        self.code = _class_codes(self.name)  # (N,) index in CLASS_NAMES, len(...) if other
 
     def subset(self, keep: np.ndarray) -> _Annos:
         out = _Annos.__new__(_Annos)
-        for k in ("frame", "name", "truncated", "occluded", "alpha", "bbox", "cam", "score"):
+        for k in ("frame", "name", "truncated", "occluded", "alpha", "bbox", "cam", "score",
+                  "code"):
             setattr(out, k, getattr(self, k)[keep])
         return out
 
@@ -174,9 +176,9 @@ def _canonical_classes(classes: Sequence[str]) -> list[str]:
 
 def _ignored_gt(gt: _Annos, cls: str, difficulty: int) -> np.ndarray:
     """(G,) int8: 0 valid, 1 ignored (neighbour or too hard), -1 other class (spec §2)."""
-    c = cls.lower()
-    is_c = gt.name == c
-    neighbour = gt.name == NEIGHBOUR.get(c, "\0")
+    codes = _gt_codes(cls)
+    is_c = gt.code == codes[0]
+    neighbour = np.isin(gt.code, codes[1:])
     height = gt.bbox[:, 3] - gt.bbox[:, 1]
     hard = ((gt.occluded > MAX_OCCLUSION[difficulty]) | (gt.truncated > MAX_TRUNCATION[difficulty])
             | (height <= MIN_HEIGHT[difficulty]))
@@ -189,7 +191,7 @@ def _ignored_gt(gt: _Annos, cls: str, difficulty: int) -> np.ndarray:
 def _ignored_det(det: _Annos, cls: str, difficulty: int) -> np.ndarray:
     """(D,) int8: 1 if smaller than MIN_HEIGHT (any class), else 0 for class c, -1 other."""
     height = np.abs(det.bbox[:, 1] - det.bbox[:, 3])
-    out = np.where(det.name == cls.lower(), 0, -1).astype(np.int8)
+    out = np.where(det.code == _CODE[cls.lower()], 0, -1).astype(np.int8)
     out[height < MIN_HEIGHT[difficulty]] = 1
     return out
 
@@ -232,7 +234,7 @@ def evaluate(gt_annos: Sequence, det_annos: Sequence, classes: Sequence[str] = D
     dc, gt = gt_all.subset(is_dc), gt_all.subset(~is_dc)
 
     # Same-frame pairs that matter for at least one class; overlaps once per metric.
-    gt_code, det_code = _class_codes(gt.name), _class_codes(det.name)
+    gt_code, det_code = gt.code, det.code
     det_small = np.abs(det.bbox[:, 1] - det.bbox[:, 3]) < _MAX_MIN_HEIGHT
     gt_rel = np.zeros(len(gt), bool)
     det_rel = det_small.copy()
@@ -249,13 +251,7 @@ def evaluate(gt_annos: Sequence, det_annos: Sequence, classes: Sequence[str] = D
     pg, pd = pg[useful], pd[useful]
     per_class = {c: np.flatnonzero(m[useful]) for c, m in per_class.items()}
     det_boxes, gt_boxes = camera_to_geometry_boxes(det.cam), camera_to_geometry_boxes(gt.cam)
-    bev = pair_overlaps(det_boxes, gt_boxes, pd, pg, "bev")
-    # 3D IoU <= BEV IoU (the height overlap is at most the smaller height), so pairs at or
-    # below the smallest 3D threshold in use can never count and are left 0.
-    min_3d = min(MIN_OVERLAPS[s]["3d"][CLASS_NAMES.index(c)] for s in overlap_sets for c in classes)
-    todo = np.flatnonzero(bev > min_3d)
-    ov_3d = np.zeros(pg.size)
-    ov_3d[todo] = pair_overlaps(det_boxes, gt_boxes, pd[todo], pg[todo], "3d")
+    bev, ov_3d = pair_overlaps_bev_3d(det_boxes, gt_boxes, pd, pg)
     overlaps = {
         "bbox": image_overlap_aligned(det.bbox[pd], gt.bbox[pg], criterion=-1),
         "bev": bev,

@@ -31,6 +31,7 @@ __all__ = [
     "camera_to_geometry_boxes",
     "box3d_overlap_aligned",
     "pair_overlaps",
+    "pair_overlaps_bev_3d",
     "bev_iou_camera",
 ]
 
@@ -141,6 +142,32 @@ def pair_overlaps(det_boxes: np.ndarray, gt_boxes: np.ndarray, pair_det: np.ndar
         fn = iou_bev_aligned if metric == "bev" else iou_3d_aligned
         out[idx] = fn(torch.from_numpy(a[pd[idx]]), torch.from_numpy(b[pg[idx]])).numpy()
     return out
+
+
+def pair_overlaps_bev_3d(det_boxes: np.ndarray, gt_boxes: np.ndarray, pair_det: np.ndarray,
+                         pair_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """BEV and 3D IoU of the pairs at the cost of one polygon clipping.
+
+    The BEV IoU comes from :func:`parta2.geometry.iou_bev_aligned`; the BEV
+    intersection is recovered from it, ``I = iou·(A + B) / (1 + iou)`` (a few
+    ulp of float64), and the 3D IoU follows spec §4:
+    ``I·dz_overlap / (V_a + V_b − I·dz_overlap)``. Agrees with
+    :func:`parta2.geometry.iou_3d_aligned` to ~1e-15 (tested).
+
+    Returns:
+        ``(bev, iou3d)`` (P,) float64 each.
+    """
+    a, b = det_boxes[pair_det], gt_boxes[pair_gt]
+    bev = pair_overlaps(det_boxes, gt_boxes, pair_det, pair_gt, "bev")
+    area_a, area_b = a[:, 3] * a[:, 4], b[:, 3] * b[:, 4]
+    inter = bev * (area_a + area_b) / (1.0 + bev)
+    top = np.minimum(a[:, 2] + 0.5 * a[:, 5], b[:, 2] + 0.5 * b[:, 5])
+    bot = np.maximum(a[:, 2] - 0.5 * a[:, 5], b[:, 2] - 0.5 * b[:, 5])
+    inter3 = inter * np.maximum(top - bot, 0.0)
+    union = area_a * a[:, 5] + area_b * b[:, 5] - inter3
+    ok = (bev > 0) & (a[:, 5] > 0) & (b[:, 5] > 0) & (union > 0)
+    iou3 = np.where(ok, inter3 / np.where(ok, union, 1.0), 0.0)
+    return bev, iou3
 
 
 def bev_iou_camera(a: np.ndarray, b: np.ndarray) -> np.ndarray:

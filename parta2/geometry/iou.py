@@ -5,18 +5,25 @@ vertex slots.
 
 Method. For each pair (A, B) the rectangle of B is expressed in A's box frame
 (A becomes the axis-aligned rectangle ``[-dx/2, dx/2] x [-dy/2, dy/2]``) and
-clipped against A's four half-planes with Sutherland-Hodgman, vectorised over
-all pairs at once: a polygon is a (P, K) pair of x/y tensors plus a vertex
-count, padded with its first vertex so that the shoelace sum needs no mask.
-The intersection area is the shoelace area of the clipped polygon. Everything
-is computed in float64 (whatever the input dtype) in A's local frame, so that
-identical boxes give exactly IoU 1 (up to 1e-15), boxes sharing an edge give 0
-(up to ~1e-16 slivers), and far-from-origin scenes lose no precision. Zero-area
-boxes give IoU 0 (never NaN). The result is cast back to the inputs' dtype.
+clipped by Sutherland-Hodgman against A's four half-planes (two slabs, x then
+y, both sides of a slab in one pass), vectorised over all pairs at once: a
+polygon is a (P, K+1) pair of x/y tensors plus a vertex count, closed and
+padded with its first vertex so that the shoelace sum needs no mask. The
+intersection area is the shoelace area of the clipped polygon. Before
+clipping, exact shortcuts settle most pairs: the separating-axis test on both
+boxes' axes (the AABB of one box in the other's frame) gives 0 for disjoint
+pairs, and a box lying inside the other gives its own area.
+
+Precision: everything is computed in float64 (whatever the input dtype) in A's
+local frame, so identical boxes give IoU 1 (up to 1e-15), boxes sharing an
+edge or a corner give 0 (up to ~1e-16 slivers), and far-from-origin scenes lose
+nothing. Zero-area boxes give IoU 0 (never NaN). The result has the inputs'
+(promoted) dtype. IoU is not differentiable here (inputs are detached).
 
 Pairwise (N, M) functions first keep only pairs whose bounding circles (and,
-for 3D, z-extents) overlap, then clip those candidate pairs in chunks; the rest
-of the matrix is 0. Memory stays O(chunk), not O(N * M * K).
+for 3D, z-extents) overlap, found on a uniform grid (:func:`candidate_pairs`),
+then clip those pairs in chunks of ``_CLIP_CHUNK``; the rest of the matrix is
+0. Memory is O(N M) for the output only, never O(N M K).
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from parta2.geometry.boxes import check_boxes
+from parta2.geometry.boxes import check_boxes, limit_period
 
 __all__ = [
     "intersection_bev",
@@ -38,9 +45,10 @@ __all__ = [
     "pair_iou_bev_exceeds",
 ]
 
-# Pairs clipped per chunk (each chunk allocates ~20 (P, 16) float64 tensors).
+# Pairs clipped per chunk (each chunk allocates ~20 (P, 18) float64 tensors).
 _CLIP_CHUNK = 1 << 17
-# Elements of the (rows, M) prefilter matrix evaluated at once.
+# Candidate (grid-neighbour) pairs gathered at once by candidate_pairs, and rows
+# of the dense axis-aligned IoU evaluated at once (x M).
 _PREFILTER_CHUNK = 1 << 22
 # At most this many grid cells per axis in the candidate-pair grid.
 _MAX_CELLS = 1 << 20
@@ -50,14 +58,21 @@ _PREFILTER_REL = 1e-4
 _PREFILTER_ABS = 1e-4
 
 
-def _check_pair(a: Tensor, b: Tensor, fn: str, aligned: bool) -> torch.dtype:
+def _check_pair(a: Tensor, b: Tensor, fn: str, aligned: bool) -> tuple[Tensor, Tensor, torch.dtype]:
+    """Validate; return detached working copies (at least float32) and the output dtype."""
     check_boxes(a, fn, "a")
     check_boxes(b, fn, "b")
     if a.device != b.device:
         raise ValueError(f"{fn}: arguments 'a' and 'b' must be on one device, got {a.device} and {b.device}")
     if aligned and a.shape[0] != b.shape[0]:
         raise ValueError(f"{fn}: arguments 'a' and 'b' must have the same N, got {a.shape[0]} and {b.shape[0]}")
-    return torch.promote_types(a.dtype, b.dtype)
+    return _work(a), _work(b), torch.promote_types(a.dtype, b.dtype)
+
+
+def _work(t: Tensor) -> Tensor:
+    """No autograd through IoU / NMS; half precision is upcast (the prefilter slack needs >= float32)."""
+    t = t.detach()
+    return t if t.dtype in (torch.float32, torch.float64) else t.float()
 
 
 # --------------------------------------------------------------------------- clipping core
@@ -297,7 +312,7 @@ def candidate_pairs(a: Tensor, b: Tensor, use_z: bool = False) -> tuple[Tensor, 
 
 def intersection_bev(a: Tensor, b: Tensor) -> Tensor:
     """Pairwise BEV intersection area (m^2) of rotated boxes, (N, 7) x (M, 7) -> (N, M)."""
-    dtype = _check_pair(a, b, "intersection_bev", aligned=False)
+    a, b, dtype = _check_pair(a, b, "intersection_bev", aligned=False)
     out = torch.zeros(a.shape[0], b.shape[0], dtype=dtype, device=a.device)
     ia, ib = candidate_pairs(a, b)
     if ia.numel():
@@ -306,7 +321,7 @@ def intersection_bev(a: Tensor, b: Tensor) -> Tensor:
 
 
 def _pairwise(a: Tensor, b: Tensor, fn: str, three_d: bool) -> Tensor:
-    dtype = _check_pair(a, b, fn, aligned=False)
+    a, b, dtype = _check_pair(a, b, fn, aligned=False)
     out = torch.zeros(a.shape[0], b.shape[0], dtype=dtype, device=a.device)
     ia, ib = candidate_pairs(a, b, use_z=three_d)
     if ia.numel() == 0:
@@ -340,7 +355,7 @@ def iou_3d(a: Tensor, b: Tensor) -> Tensor:
 
 
 def _aligned(a: Tensor, b: Tensor, fn: str, three_d: bool) -> Tensor:
-    dtype = _check_pair(a, b, fn, aligned=True)
+    a, b, dtype = _check_pair(a, b, fn, aligned=True)
     pa, pb = a.double(), b.double()
     inter = pair_intersection_bev(pa, pb)
     if three_d:
@@ -363,8 +378,6 @@ def iou_3d_aligned(a: Tensor, b: Tensor) -> Tensor:
 
 def _nearest_axis_bev(boxes: Tensor) -> Tensor:
     """Snap headings to the nearest axis: (N, 7) -> (N, 4) ``x1, y1, x2, y2`` (OpenPCDet)."""
-    from parta2.geometry.boxes import limit_period
-
     rot = limit_period(boxes[:, 6], 0.5, torch.pi).abs()  # [0, pi/2]
     swap = rot > torch.pi / 4
     dx = torch.where(swap, boxes[:, 4], boxes[:, 3])
@@ -380,8 +393,9 @@ def iou_bev_axis_aligned(a: Tensor, b: Tensor) -> Tensor:
     has dx and dy swapped, then boxes are compared as axis-aligned rectangles
     (OpenPCDet's ``boxes3d_nearest_bev_iou``, used for anchor assignment).
     """
-    dtype = _check_pair(a, b, "iou_bev_axis_aligned", aligned=False)
-    ra, rb = _nearest_axis_bev(a.to(dtype)), _nearest_axis_bev(b.to(dtype))
+    a, b, dtype = _check_pair(a, b, "iou_bev_axis_aligned", aligned=False)
+    work = torch.promote_types(a.dtype, b.dtype)
+    ra, rb = _nearest_axis_bev(a.to(work)), _nearest_axis_bev(b.to(work))
     out = torch.empty(a.shape[0], b.shape[0], dtype=dtype, device=a.device)
     area_b = (rb[:, 2] - rb[:, 0]) * (rb[:, 3] - rb[:, 1])
     rows = max(1, _PREFILTER_CHUNK // max(b.shape[0], 1))
@@ -390,5 +404,5 @@ def iou_bev_axis_aligned(a: Tensor, b: Tensor) -> Tensor:
         w = (torch.minimum(r[..., 2], rb[None, :, 2]) - torch.maximum(r[..., 0], rb[None, :, 0])).clamp_min(0)
         h = (torch.minimum(r[..., 3], rb[None, :, 3]) - torch.maximum(r[..., 1], rb[None, :, 1])).clamp_min(0)
         area_a = ((r[..., 2] - r[..., 0]) * (r[..., 3] - r[..., 1]))  # (rows, 1)
-        out[s : s + rows] = _ratio(w * h, area_a, area_b[None, :])
+        out[s : s + rows] = _ratio(w * h, area_a, area_b[None, :]).to(dtype)
     return out

@@ -150,7 +150,7 @@ def nms_bev(
     if scores.device != boxes.device:
         raise ValueError(f"{fn}: arguments 'boxes' and 'scores' must be on one device")
     thr = torch.full((boxes.shape[0],), float(iou_threshold), dtype=torch.float64, device=boxes.device)
-    return _nms(boxes.double(), scores, thr, pre_max, post_max)
+    return _nms(boxes.detach().double(), scores.detach(), thr, pre_max, post_max)
 
 
 def nms_bev_multiclass(
@@ -188,16 +188,18 @@ def nms_bev_multiclass(
         raise ValueError(f"{fn}: argument 'labels' must be an integer tensor, got {labels.dtype}")
     _check_limit(pre_max, fn, "pre_max")
     _check_limit(post_max, fn, "post_max")
+    if scores.device != boxes.device or labels.device != boxes.device:
+        raise ValueError(f"{fn}: arguments 'boxes', 'scores' and 'labels' must be on one device")
     if isinstance(iou_threshold, Tensor):
         _check_scores(iou_threshold, n, fn, "iou_threshold")
         thr = iou_threshold.to(device=boxes.device, dtype=torch.float64)
     else:
         thr = torch.full((n,), float(iou_threshold), dtype=torch.float64, device=boxes.device)
-    b64 = boxes.double()
+    b64 = boxes.detach().double()
     if n:
         extent = b64[:, 0:2].abs().max() + torch.hypot(b64[:, 3], b64[:, 4]).max()
         span = 2 * extent + 10.0
         _, dense_labels = torch.unique(labels, return_inverse=True)
         b64 = b64.clone()
         b64[:, 0] = b64[:, 0] + dense_labels.to(torch.float64) * span
-    return _nms(b64, scores, thr, pre_max, post_max)
+    return _nms(b64, scores.detach(), thr, pre_max, post_max)

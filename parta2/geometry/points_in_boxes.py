@@ -9,9 +9,11 @@ A point p is inside box b when, in b's frame ``q = R(-heading) (p - centre)``,
 ~100 m) count as inside. The test runs in float64.
 
 Speed: points are sorted by x once; each box's candidate points are the x-slab
-of its axis-aligned bounding box, found by binary search, so only
-(point, box) pairs whose AABBs overlap are tested exactly. No Python loop over
-points or boxes.
+of its axis-aligned bounding box, found by binary search, then cut to the
+AABB's y and z range (cheap, in the input dtype with 1 mm slack), and only the
+survivors get the exact test. No Python loop over points or boxes; memory is
+bounded by processing boxes in chunks of ``_CHUNK`` slab pairs. Not
+differentiable (inputs are detached).
 """
 
 from __future__ import annotations
@@ -31,13 +33,18 @@ _AABB_SLACK = 1e-3
 _CHUNK = 1 << 22
 
 
-def _check(points: Tensor, boxes: Tensor, fn: str) -> None:
+def _check(points: Tensor, boxes: Tensor, fn: str) -> tuple[Tensor, Tensor]:
+    """Validate; return detached working copies (half precision upcast to float32)."""
     check_points(points, fn, "points")
     check_boxes(boxes, fn, "boxes")
     if points.device != boxes.device:
         raise ValueError(
             f"{fn}: arguments 'points' and 'boxes' must be on one device, got {points.device} and {boxes.device}"
         )
+    points, boxes = points[:, :3].detach(), boxes.detach()
+    if points.dtype not in (torch.float32, torch.float64):
+        points = points.float()
+    return points, boxes
 
 
 def points_in_boxes_pairs(points: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor]:
@@ -50,7 +57,7 @@ def points_in_boxes_pairs(points: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor
     Returns:
         ``(point_idx, box_idx)``: (P,) int64 each, sorted by box then point.
     """
-    _check(points, boxes, "points_in_boxes_pairs")
+    points, boxes = _check(points, boxes, "points_in_boxes_pairs")
     return _pairs(points, boxes)
 
 
@@ -68,11 +75,11 @@ def _pairs(points: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor]:
     ex = (c.abs() * hx + s.abs() * hy + _AABB_SLACK).to(points.dtype)
     ey = (s.abs() * hx + c.abs() * hy + _AABB_SLACK).to(points.dtype)
     ez = (hz + _AABB_SLACK).to(points.dtype)
-    bc = boxes[:, 0:3]
+    bx, by, bz = (boxes[:, k].contiguous() for k in range(3))
     xs, order = torch.sort(points[:, 0])
     ys, zs = points[:, 1][order], points[:, 2][order]
-    lo = torch.searchsorted(xs, (bc[:, 0] - ex).contiguous(), side="left")  # (M,) x-slab of each box
-    hi = torch.searchsorted(xs, (bc[:, 0] + ex).contiguous(), side="right")
+    lo = torch.searchsorted(xs, bx - ex, side="left")  # (M,) x-slab of each box
+    hi = torch.searchsorted(xs, bx + ex, side="right")
     counts = hi - lo
     ends = torch.cumsum(counts, 0)
     ia_list, ib_list = [], []
@@ -84,7 +91,7 @@ def _pairs(points: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor]:
         if total:
             bi = torch.repeat_interleave(torch.arange(box, stop, device=dev), counts[box:stop])  # (T,)
             rank = torch.arange(base, base + total, device=dev) - (ends - counts)[bi] + lo[bi]
-            near = ((ys[rank] - bc[bi, 1]).abs() <= ey[bi]) & ((zs[rank] - bc[bi, 2]).abs() <= ez[bi])
+            near = ((ys[rank] - by[bi]).abs() <= ey[bi]) & ((zs[rank] - bz[bi]).abs() <= ez[bi])
             bi, rank = bi[near], rank[near]
             d = points[order[rank], 0:3].double() - bxs[bi, 0:3]  # (P, 3) exact test in float64
             cb, sb = c[bi], s[bi]
@@ -108,18 +115,18 @@ def points_in_boxes_mask(points: Tensor, boxes: Tensor) -> Tensor:
     ``mask[j, i]`` is True when point i is inside box j (faces included, see
     the module docstring for the tolerance).
     """
-    _check(points, boxes, "points_in_boxes_mask")
-    mask = torch.zeros(boxes.shape[0], points.shape[0], dtype=torch.bool, device=points.device)
-    pi, bi = _pairs(points, boxes)
+    pts, bxs = _check(points, boxes, "points_in_boxes_mask")
+    mask = torch.zeros(bxs.shape[0], pts.shape[0], dtype=torch.bool, device=pts.device)
+    pi, bi = _pairs(pts, bxs)
     mask[bi, pi] = True
     return mask
 
 
 def points_in_boxes(points: Tensor, boxes: Tensor) -> Tensor:
     """Index of the first box containing each point, or -1; (N, 3+C) x (M, 7) -> (N,) int64."""
-    _check(points, boxes, "points_in_boxes")
-    out = torch.full((points.shape[0],), -1, dtype=torch.int64, device=points.device)
-    pi, bi = _pairs(points, boxes)
+    pts, bxs = _check(points, boxes, "points_in_boxes")
+    out = torch.full((pts.shape[0],), -1, dtype=torch.int64, device=pts.device)
+    pi, bi = _pairs(pts, bxs)
     if pi.numel():
         first = torch.full_like(out, boxes.shape[0])
         first.scatter_reduce_(0, pi, bi, reduce="amin")

@@ -74,7 +74,12 @@ def shapely_iou_aligned(a: np.ndarray, b: np.ndarray, three_d: bool = False) -> 
 
 
 def shapely_iou_pairwise(a: np.ndarray, b: np.ndarray, three_d: bool = False) -> np.ndarray:
-    """Reference (n, m) IoU matrix with shapely."""
+    """Reference (n, m) IoU matrix with shapely (pairs farther apart than the sum of their
+    half diagonals cannot overlap and are 0 without calling shapely)."""
     n, m = a.shape[0], b.shape[0]
-    ia, ib = np.repeat(np.arange(n), m), np.tile(np.arange(m), n)
-    return shapely_iou_aligned(a[ia], b[ib], three_d).reshape(n, m)
+    ra, rb = np.hypot(a[:, 3], a[:, 4]) / 2, np.hypot(b[:, 3], b[:, 4]) / 2
+    dist = np.hypot(a[:, None, 0] - b[None, :, 0], a[:, None, 1] - b[None, :, 1])
+    ia, ib = np.nonzero(dist <= (ra[:, None] + rb[None, :]) * 1.01 + 1e-6)
+    out = np.zeros((n, m))
+    out[ia, ib] = shapely_iou_aligned(a[ia], b[ib], three_d)
+    return out

@@ -50,15 +50,15 @@ def box_surface_points(box: np.ndarray, rng: np.random.Generator, density: float
     return p @ rot.T + np.array([x, y, z])
 
 
-def surface_frame(boxes, labels, names, seed: int = 0, ground: bool = True, clutter: int = 300,
-                  frame_id: str = "000000") -> Frame:
-    """A Frame with points on the boxes' surfaces, a ground plane and random clutter."""
+def surface_frame(boxes, labels, names, seed: int = 0, ground: int = 6000, clutter: int = 300,
+                  frame_id: str = "000000", density: float = 60.0) -> Frame:
+    """A Frame with points on the boxes' surfaces, ``ground`` ground-plane points and clutter."""
     rng = np.random.default_rng(seed)
     boxes = np.asarray(boxes, np.float32).reshape(-1, 7)
-    parts = [box_surface_points(b, rng) for b in boxes]
+    parts = [box_surface_points(b, rng, density) for b in boxes]
     if ground:
-        g = np.stack([rng.uniform(0.5, 40.0, 6000), rng.uniform(-20, 20, 6000),
-                      np.full(6000, GROUND_Z) + rng.normal(0, 0.02, 6000)], 1)
+        g = np.stack([rng.uniform(0.5, 40.0, ground), rng.uniform(-20, 20, ground),
+                      np.full(ground, GROUND_Z) + rng.normal(0, 0.02, ground)], 1)
         parts.append(g)
     if clutter:
         c = np.stack([rng.uniform(0.5, 40, clutter), rng.uniform(-20, 20, clutter),

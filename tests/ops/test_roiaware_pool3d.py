@@ -293,15 +293,19 @@ def test_axis_aligned_matches_dense_histogram(device):
 
 @pytest.mark.parametrize("mode", ["max", "avg"])
 def test_gradcheck_float64(mode):
-    rois, points, _ = random_scene(5, num_rois=4, num_points=60, dtype=torch.float64)
+    rois, _, _ = random_scene(5, num_rois=3, dtype=torch.float64)
     gen = torch.Generator().manual_seed(5)
-    distinct = torch.randperm(60 * 2, generator=gen).double().reshape(60, 2) * 0.01  # gaps >> eps
+    rois[:, :3] = rois[0, :3] + 0.2 * torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    points = rois[0, :3] + (torch.rand(20, 3, generator=gen, dtype=torch.float64) - 0.5) * 0.8
+    distinct = torch.randperm(20 * 2, generator=gen).double().reshape(20, 2) * 0.01  # gaps >> eps
     features = distinct.requires_grad_(True)
 
     def fn(f):
-        return roiaware_pool3d(rois, points, f, (3, 2, 2), mode).pooled
+        return roiaware_pool3d(rois, points, f, 2, mode).pooled
 
-    assert fn(features).detach().abs().sum() > 0
+    out = roiaware_pool3d(rois, points, features, 2, mode)
+    assert out.occupied.sum() >= 10  # several cells, most with several points
+    assert len(roi_point_pairs(rois, points, 2).roi_index) > 2 * out.occupied.sum()
     assert torch.autograd.gradcheck(fn, (features,), eps=1e-6, atol=1e-6)
 
 

@@ -23,6 +23,8 @@ from .lidar import Lidar, LidarConfig, Scan
 from .scene import Scene
 
 _FRAME_STREAM = 0x5EED  # distinguishes frame generators from other streams of one seed
+# A frame with fewer labels is redrawn (from the same generator, so still deterministic).
+MIN_LABELS, MAX_SCENE_TRIES = 5, 4
 
 
 @dataclass
@@ -96,7 +98,11 @@ def simulate_scene(scene: Scene, seed: int | np.random.Generator = 0, beams: int
 
 def simulate_frame(seed: int = 0, index: int = 0, beams: int = 64,
                    lidar: LidarConfig | None = None) -> SimFrame:
-    """Frame ``index`` of the dataset with ``seed``: a random street scene, scanned."""
+    """Frame ``index`` of the dataset with ``seed``: a random street scene, scanned
+    (redrawn if it has fewer than ``MIN_LABELS`` labelled objects)."""
     rng = frame_rng(seed, index)
-    scene = random_scene(rng)
-    return simulate_scene(scene, rng, beams=beams, lidar=lidar)
+    for _ in range(MAX_SCENE_TRIES):
+        frame = simulate_scene(random_scene(rng), rng, beams=beams, lidar=lidar)
+        if len(frame.labelled) >= MIN_LABELS:
+            break
+    return frame

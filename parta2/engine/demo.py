@@ -1,0 +1,192 @@
+"""``parta2 demo`` / ``make demo``: the whole loop on a small synthetic world.
+
+1. ``OUT/data``: a synthetic KITTI-layout dataset (``parta2.data.synthetic``)
+   and its GT-sampling database (``parta2.data.database``);
+2. ``OUT/run``: a small Part-A² (``configs/parta2_anchor_synth_small.yaml``
+   plus the budget overrides below) trained on its train split, evaluated on
+   its val split during training;
+3. ``OUT/eval``: ``best.pt`` evaluated on val — KITTI result files,
+   ``kitti_table.txt``, ``metrics.json`` (AP, recall, part error);
+4. ``OUT/pictures``: BEV pictures of a few val frames (points, GT boxes green,
+   detections red), with ``parta2.viz.bev`` when it is built, else a
+   minimal matplotlib drawing;
+5. a summary: where everything is, the Car 3D AP (R40, moderate) and the time.
+
+``--fast`` is a smoke test of the same path (a few frames, a few steps);
+its AP means nothing. The full budget is sized for this project's 2-core
+reference machine (``make demo`` <= 15 minutes); see README.md for the
+measured time and AP.
+
+A previous demo in ``OUT`` (marked by ``OUT/.parta2-demo``) is replaced;
+any other non-empty ``OUT`` is refused.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from parta2.errors import Parta2Error
+
+__all__ = ["DemoPlan", "FULL", "FAST", "run_demo"]
+
+_MARKER = ".parta2-demo"
+
+
+@dataclass(frozen=True)
+class DemoPlan:
+    """Sizes of a demo run."""
+
+    frames: int
+    val_fraction: float
+    config: str
+    overrides: list[str] = field(default_factory=list)
+    pictures: int = 4
+    seed: int = 0
+
+
+FULL = DemoPlan(frames=64, val_fraction=0.25, config="parta2_anchor_synth_small.yaml",
+                overrides=["train.epochs=10", "train.eval_every=5"])
+FAST = DemoPlan(frames=6, val_fraction=0.34, config="parta2_anchor_synth_small.yaml",
+                overrides=["train.epochs=1", "train.eval_every=0", "train.batch_size=1"],
+                pictures=2)
+
+
+def _config_path(name: str) -> Path:
+    here = Path(__file__).resolve().parents[2] / "configs" / name
+    if not here.is_file():
+        raise Parta2Error(f"demo config {here} not found (run the demo from a parta2 checkout)")
+    return here
+
+
+def _prepare_out(out: Path) -> None:
+    if out.exists() and any(out.iterdir()):
+        if not (out / _MARKER).is_file():
+            raise Parta2Error(f"{out} exists and is not a previous demo; choose another --out")
+        for name in ("data", "run", "eval", "pictures", "kitti_table.txt", "summary.txt"):
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    (out / _MARKER).write_text("parta2 demo output; `parta2 demo` may replace this folder\n")
+
+
+def draw_bev(path: Path, points, gt_boxes, det_boxes, det_scores, det_names,
+             point_cloud_range) -> None:
+    """A minimal BEV PNG: points (grey, by height), GT boxes (green), detections (red + score)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from parta2.geometry import boxes_to_bev_corners
+
+    x0, y0, _, x1, y1, _ = point_cloud_range
+    fig, ax = plt.subplots(figsize=(8, 8 * (y1 - y0) / (x1 - x0)))
+    keep = ((points[:, 0] >= x0) & (points[:, 0] < x1) & (points[:, 1] >= y0)
+            & (points[:, 1] < y1))
+    p = points[keep]
+    ax.scatter(p[:, 0], p[:, 1], s=0.2, c=p[:, 2], cmap="Greys", vmin=-2.5, vmax=1.0)
+    for boxes, colour in ((gt_boxes, "tab:green"), (det_boxes, "tab:red")):
+        if len(boxes):
+            corners = boxes_to_bev_corners(torch.as_tensor(boxes).double()).numpy()  # (K, 4, 2)
+            for c in corners:
+                ring = list(c) + [c[0]]
+                ax.plot([q[0] for q in ring], [q[1] for q in ring], color=colour, lw=1.0)
+    for box, score, name in zip(det_boxes, det_scores, det_names):
+        ax.text(box[0], box[1], f"{name[:3]} {score:.2f}", color="tab:red", fontsize=6)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, forward)")
+    ax.set_ylabel("y (m, left)")
+    ax.set_title(f"{path.stem}: GT green, detections red")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _pictures(out: Path, checkpoint: Path, data: Path, plan: DemoPlan) -> list[Path]:
+    """BEV pictures of the first val frames with the checkpoint's detections."""
+    from parta2.data.kitti import KittiDataset
+    from parta2.engine.inference import Detector
+
+    det = Detector.from_checkpoint(checkpoint, device="cpu")
+    ds = KittiDataset(data, "val", det.class_names, det.cfg.data, training=False)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for i in range(min(plan.pictures, len(ds))):
+        frame = ds[i]
+        d = det.detect(frame.points, frame_id=frame.frame_id)  # frame is already FOV-cropped
+        path = out / f"bev_{frame.frame_id}.png"
+        draw_bev(path, frame.points, frame.gt_boxes, d.boxes.numpy(), d.scores.tolist(),
+                 d.label_names, det.cfg.data.point_cloud_range)
+        written.append(path)
+    return written
+
+
+def run_demo(out: Path, fast: bool = False) -> int:
+    """Synthesise, train, evaluate and draw (see the module doc); returns 0."""
+    from parta2.data.database import build_database
+    from parta2.data.synthetic import generate_dataset
+    from parta2.engine.config import load_config
+    from parta2.engine.evaluate import evaluate_model, summary_lines
+    from parta2.engine.inference import model_from_checkpoint
+    from parta2.engine.train import default_components, train
+
+    plan = FAST if fast else FULL
+    out = Path(out)
+    t0 = time.perf_counter()
+    _prepare_out(out)
+    data = out / "data"
+    cfg = load_config(_config_path(plan.config), plan.overrides)
+    print(f"[1/4] synthesising {plan.frames} frames -> {data}")
+    generate_dataset(data, frames=plan.frames, seed=plan.seed, val_fraction=plan.val_fraction,
+                     progress=True)
+    print(build_database(data, split="train", classes=cfg.class_names, progress=False))
+    t_data = time.perf_counter() - t0
+
+    print(f"[2/4] training ({plan.config} {' '.join(plan.overrides)}) -> {out / 'run'}")
+    result = train(cfg, data, out / "run")
+    t_train = time.perf_counter() - t0 - t_data
+    checkpoint = result.best_checkpoint or result.last_checkpoint
+
+    print(f"[3/4] evaluating {checkpoint.name} on val -> {out / 'eval'}")
+    comps = default_components()
+    model, run_cfg = model_from_checkpoint(checkpoint, device="cpu")
+    val = comps.build_dataset(run_cfg, data, "val", False)
+    metrics = evaluate_model(model, run_cfg, val, out_dir=out / "eval",
+                             make_loader=comps.make_loader, batch_size=run_cfg.train.batch_size,
+                             num_workers=run_cfg.train.num_workers)
+    table = (out / "eval" / "kitti_table.txt")
+    if table.is_file():
+        shutil.copyfile(table, out / "kitti_table.txt")
+
+    print(f"[4/4] drawing BEV pictures -> {out / 'pictures'}")
+    pictures = _pictures(out / "pictures", checkpoint, data, plan)
+    total = time.perf_counter() - t0
+
+    ap = metrics["flat"].get("Car/AP_R40/3d/moderate")
+    lines = summary_lines(metrics) + [
+        "",
+        f"parta2 demo{' --fast' if fast else ''}: {plan.frames} synthetic frames, "
+        f"{result.step} training steps, {total / 60:.1f} min "
+        f"(data {t_data:.0f} s, training {t_train:.0f} s)",
+        "Car 3D AP (R40, moderate) on the synthetic val split: "
+        + (f"{ap:.2f}" if ap is not None else "n/a"),
+        f"dataset:      {data}",
+        f"run folder:   {out / 'run'} (config.yaml, log.txt, metrics.jsonl, loss.png, ap.png)",
+        f"checkpoint:   {checkpoint}",
+        f"evaluation:   {out / 'eval'} (data/ KITTI results, metrics.json, kitti_table.txt)",
+        f"KITTI table:  {out / 'kitti_table.txt'}",
+        f"pictures:     {', '.join(str(p) for p in pictures)}",
+    ]
+    text = "\n".join(lines)
+    (out / "summary.txt").write_text(text + "\n")
+    print(text)
+    return 0

@@ -1,0 +1,212 @@
+"""What ``parta2 viz`` draws: frames of a KITTI-layout dataset and their detections.
+
+A :class:`VizFrame` holds one frame ready to draw, in the LiDAR frame:
+
+- the points: with ``--checkpoint``, the stage-I points the model saw (voxel
+  centres, after its FOV and range crops) with their predicted part
+  locations and foreground scores; otherwise the velodyne points inside the
+  camera FOV and the default input range (DESIGN.md §4), the points inside
+  a GT box carrying their *ground-truth* part location (so a ``--det`` or
+  GT-only picture still shows the part colouring, labelled as GT);
+- the labelled boxes (every class but DontCare), converted from the camera
+  frame once (``parta2.geometry.boxes_camera_to_lidar``);
+- the predicted boxes: run by ``parta2.engine.inference.Detector`` or read
+  from KITTI result files (a frame without a result file has none).
+
+Shape shorthand: N points, M GT boxes, K detections, R proposals.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from parta2.errors import ConfigError, DataFormatError
+
+__all__ = ["VizFrame", "frame_ids", "viz_frames", "kitti_boxes_to_lidar", "gt_part_locations",
+           "DEFAULT_FRAMES"]
+
+DEFAULT_FRAMES = 4  # frames drawn when --frames is not given (the first ones of the split)
+
+
+@dataclass
+class VizFrame:
+    """One frame ready to draw (numpy, LiDAR frame).
+
+    Attributes:
+        frame_id: KITTI id.
+        points: (N, 3+C) points drawn.
+        gt_boxes: (M, 7) labelled boxes (all classes but DontCare).
+        gt_names: M class names.
+        pred_boxes / pred_scores / pred_names: (K, 7) / (K,) / K, or None when
+            there is no detection source.
+        part_locs: (N, 3) part locations of ``points`` (predicted, or GT ones
+            with NaN outside GT boxes), or None.
+        fg_scores: (N,) foreground probabilities (predicted, or 1 inside a GT box).
+        proposals: (R, 7) stage-I proposals, or None.
+        point_cloud_range: (6,) the view.
+        title: caption of the picture.
+    """
+
+    frame_id: str
+    points: np.ndarray
+    gt_boxes: np.ndarray
+    gt_names: list[str]
+    pred_boxes: np.ndarray | None = None
+    pred_scores: np.ndarray | None = None
+    pred_names: list[str] | None = None
+    part_locs: np.ndarray | None = None
+    fg_scores: np.ndarray | None = None
+    proposals: np.ndarray | None = None
+    point_cloud_range: tuple[float, ...] | None = None
+    title: str = ""
+
+
+def frame_ids(root: Path, split: str, frames: str | None) -> list[str]:
+    """The ids to draw: the comma list ``frames`` or the first few of ``split``."""
+    from parta2.data.kitti.dataset import split_dir_and_ids
+
+    if frames:
+        ids = [f.strip() for f in frames.split(",") if f.strip()]
+        if not ids:
+            raise ConfigError(f"--frames {frames!r} names no frame")
+        return ids
+    _, ids = split_dir_and_ids(root, split)
+    if not ids:
+        raise DataFormatError(f"{root}: split {split!r} is empty")
+    return ids[:DEFAULT_FRAMES]
+
+
+def kitti_boxes_to_lidar(objects, calib) -> np.ndarray:
+    """KITTI label objects (camera frame) -> (M, 7) float64 LiDAR boxes."""
+    from parta2.geometry import boxes_camera_to_lidar
+
+    if not objects:
+        return np.zeros((0, 7))
+    cam = np.array([[*o.location, o.dimensions[2], o.dimensions[0], o.dimensions[1],
+                     o.rotation_y] for o in objects], dtype=np.float64)  # (M, 7) x y z l h w ry
+    return boxes_camera_to_lidar(torch.from_numpy(cam), calib).numpy()
+
+
+def gt_part_locations(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth part locations: ``(part (N, 3) NaN outside every box, inside (N,) float 0/1)``."""
+    from parta2.geometry import points_in_boxes
+    from parta2.geometry.coders import part_location_targets
+
+    part = np.full((len(points), 3), np.nan)
+    if len(points) == 0 or len(boxes) == 0:
+        return part, np.zeros(len(points))
+    pts = torch.from_numpy(np.ascontiguousarray(points[:, :3], dtype=np.float64))
+    bx = torch.from_numpy(np.asarray(boxes, np.float64))
+    idx = points_in_boxes(pts, bx)  # (N,) first box index or -1
+    inside = idx >= 0
+    if bool(inside.any()):
+        part[inside.numpy()] = part_location_targets(pts[inside], bx[idx[inside]],
+                                                     clamp=True).numpy()
+    return part, inside.numpy().astype(np.float64)
+
+
+def _read_frame(data_dir: Path, frame_id: str):
+    """``(points (N, 4), calib, image_size, gt objects)`` of one frame."""
+    from parta2.data.kitti import image_size, read_calib, read_label, read_velodyne
+
+    where = f"frame {frame_id} ({data_dir})"
+    try:
+        points = read_velodyne(data_dir / "velodyne" / f"{frame_id}.bin")
+        calib = read_calib(data_dir / "calib" / f"{frame_id}.txt")
+        size = image_size(data_dir, frame_id)
+        label = data_dir / "label_2" / f"{frame_id}.txt"
+        objects = read_label(label) if label.is_file() else []
+    except FileNotFoundError as exc:
+        raise DataFormatError(f"{where}: missing file {exc.filename}") from exc
+    except DataFormatError as exc:
+        raise DataFormatError(f"{where}: {exc}") from exc
+    return points, calib, size, [o for o in objects if o.type != "DontCare"]
+
+
+def _read_results(det_dir: Path, frame_id: str, calib):
+    """``(boxes (K, 7), scores (K,), names)`` from a KITTI result file (none if absent)."""
+    from parta2.data.kitti import read_label
+
+    path = det_dir / f"{frame_id}.txt"
+    if not path.is_file():
+        print(f"parta2 viz: {path} not found: frame {frame_id} drawn without detections")
+        return np.zeros((0, 7)), np.zeros(0), []
+    objects = [o for o in read_label(path, with_score=True) if o.type != "DontCare"]
+    scores = np.array([np.nan if o.score is None else o.score for o in objects], np.float64)
+    return kitti_boxes_to_lidar(objects, calib), scores, [o.type for o in objects]
+
+
+def _cropped(points: np.ndarray, calib, size, point_cloud_range: Sequence[float]) -> np.ndarray:
+    """The points in the camera FOV and the range (what a KITTI test frame keeps)."""
+    from parta2.data.pipeline import fov_mask, range_mask
+
+    if len(points) == 0:
+        return points
+    return points[fov_mask(points, calib, size) & range_mask(points, point_cloud_range)]
+
+
+def viz_frames(root: Path, split: str, ids: Sequence[str], checkpoint: str | None = None,
+               det_dir: str | None = None) -> Iterator[VizFrame]:
+    """The frames ``ids`` of ``root``/``split`` with detections from ``checkpoint`` or ``det_dir``.
+
+    Raises:
+        ConfigError: both ``checkpoint`` and ``det_dir`` given, or ``det_dir``
+            is not a folder.
+        DataFormatError: a frame's files are missing or malformed.
+    """
+    from parta2.data.config import DataConfig
+    from parta2.data.kitti.dataset import split_dir_and_ids
+
+    if checkpoint and det_dir:
+        raise ConfigError("parta2 viz: give either --checkpoint or --det, not both")
+    if det_dir and not Path(det_dir).is_dir():
+        raise ConfigError(f"parta2 viz: --det {det_dir}: not a folder")
+    try:
+        data_dir, _ = split_dir_and_ids(root, split)
+    except DataFormatError:
+        data_dir = Path(root) / ("testing" if split == "test" else "training")
+    detector = None
+    pcr = tuple(DataConfig().point_cloud_range)
+    if checkpoint:
+        from parta2.engine.inference import Detector
+
+        detector = Detector.from_checkpoint(checkpoint)
+        pcr = tuple(detector.cfg.data.point_cloud_range)
+
+    for fid in ids:
+        points, calib, size, objects = _read_frame(data_dir, fid)
+        gt = kitti_boxes_to_lidar(objects, calib)
+        vf = VizFrame(frame_id=fid, points=points, gt_boxes=gt, gt_names=[o.type for o in objects],
+                      point_cloud_range=pcr)
+        if detector is not None:
+            det = detector.detect(points, calib=calib, image_size=size, frame_id=fid)
+            vf.pred_boxes = det.boxes.double().numpy()
+            vf.pred_scores = det.scores.double().numpy()
+            vf.pred_names = det.label_names
+            vf.proposals = None if det.proposals is None else det.proposals.double().numpy()
+            if det.point_coords is not None and len(det.point_coords):
+                vf.points = det.point_coords.double().numpy()
+                vf.part_locs = _opt(det.point_part_locs)
+                vf.fg_scores = _opt(det.point_seg_scores)
+            else:
+                vf.points = _cropped(points, calib, size, pcr)
+            colour = "predicted part locations" if vf.part_locs is not None else "height"
+            vf.title = f"{fid}: {len(gt)} GT (green), {len(det)} detections; colour = {colour}"
+        else:
+            vf.points = _cropped(points, calib, size, pcr)
+            vf.part_locs, vf.fg_scores = gt_part_locations(vf.points, gt)
+            if det_dir:
+                vf.pred_boxes, vf.pred_scores, vf.pred_names = _read_results(Path(det_dir), fid,
+                                                                             calib)
+            n_det = "" if vf.pred_boxes is None else f", {len(vf.pred_boxes)} detections"
+            vf.title = f"{fid}: {len(gt)} GT (green){n_det}; colour = GT part locations"
+        yield vf
+
+
+def _opt(t) -> np.ndarray | None:
+    return None if t is None else t.detach().double().cpu().numpy()
