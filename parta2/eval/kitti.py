@@ -163,7 +163,9 @@ def _gt_codes(cls: str) -> list[int]:
     return [_CODE[c]] + ([_CODE[NEIGHBOUR[c]]] if c in NEIGHBOUR else [])
 
 
-def _canonical_classes(classes: Sequence[str]) -> list[str]:
+def _canonical_classes(classes: Sequence[str] | str) -> list[str]:
+    if isinstance(classes, str):
+        classes = [classes]
     by_lower = {c.lower(): c for c in CLASS_NAMES}
     out = []
     for c in classes:
@@ -233,30 +235,7 @@ def evaluate(gt_annos: Sequence, det_annos: Sequence, classes: Sequence[str] = D
     is_dc = gt_all.name == "dontcare"
     dc, gt = gt_all.subset(is_dc), gt_all.subset(~is_dc)
 
-    # Same-frame pairs that matter for at least one class; overlaps once per metric.
-    gt_code, det_code = gt.code, det.code
-    det_small = np.abs(det.bbox[:, 1] - det.bbox[:, 3]) < _MAX_MIN_HEIGHT
-    gt_rel = np.zeros(len(gt), bool)
-    det_rel = det_small.copy()
-    for c in classes:
-        gt_rel |= np.isin(gt_code, _gt_codes(c))
-        det_rel |= det_code == _CODE[c.lower()]
-    pg, pd = same_frame_pairs(gt.frame, det.frame, np.flatnonzero(gt_rel), np.flatnonzero(det_rel))
-    per_class = {}
-    useful = np.zeros(pg.size, bool)
-    for c in classes:
-        m = np.isin(gt_code[pg], _gt_codes(c)) & ((det_code[pd] == _CODE[c.lower()]) | det_small[pd])
-        per_class[c] = m
-        useful |= m
-    pg, pd = pg[useful], pd[useful]
-    per_class = {c: np.flatnonzero(m[useful]) for c, m in per_class.items()}
-    det_boxes, gt_boxes = camera_to_geometry_boxes(det.cam), camera_to_geometry_boxes(gt.cam)
-    bev, ov_3d = pair_overlaps_bev_3d(det_boxes, gt_boxes, pd, pg)
-    overlaps = {
-        "bbox": image_overlap_aligned(det.bbox[pd], gt.bbox[pg], criterion=-1),
-        "bev": bev,
-        "3d": ov_3d,
-    }
+    pg, pd, per_class, overlaps = _pairs_and_overlaps(gt, det, classes)
     delta_alpha = gt.alpha[pg] - det.alpha[pd]
     dc_ratio = _dontcare_ratio(det, dc)
 
@@ -282,11 +261,40 @@ def evaluate(gt_annos: Sequence, det_annos: Sequence, classes: Sequence[str] = D
                 entry["AP_R11"][m] = [ap_r11(p) for p, _ in curves]
                 entry["AP_R40"][m] = [ap_r40(p) for p, _ in curves]
                 if m == "bbox":
-                    has = curves[0][1] is not None
-                    entry["AP_R11"]["aos"] = [ap_r11(a) for _, a in curves] if has else None
-                    entry["AP_R40"]["aos"] = [ap_r40(a) for _, a in curves] if has else None
+                    aos_curves = None if curves[0][1] is None else [a for _, a in curves]
+            for kind, fn in (("AP_R11", ap_r11), ("AP_R40", ap_r40)):
+                entry[kind]["aos"] = None if aos_curves is None else [fn(a) for a in aos_curves]
             result[c if s == "strict" else f"{c}@{s}"] = entry
     return result
+
+
+def _pairs_and_overlaps(gt: _Annos, det: _Annos, classes: list[str]):
+    """Same-frame pairs that matter for some class, and their overlaps for every metric.
+
+    A pair matters for class c if the GT is c or its neighbour and the detection is
+    c or smaller than the largest MIN_HEIGHT (it may be "ignored" and absorb a GT).
+
+    Returns:
+        ``(pair_gt (P,), pair_det (P,), {class: indices into the pairs},
+        {"bbox" | "bev" | "3d": (P,) float64 overlaps})``.
+    """
+    det_small = np.abs(det.bbox[:, 1] - det.bbox[:, 3]) < _MAX_MIN_HEIGHT
+    gt_rel = np.zeros(len(gt), bool)
+    det_rel = det_small.copy()
+    for c in classes:
+        gt_rel |= np.isin(gt.code, _gt_codes(c))
+        det_rel |= det.code == _CODE[c.lower()]
+    pg, pd = same_frame_pairs(gt.frame, det.frame, np.flatnonzero(gt_rel), np.flatnonzero(det_rel))
+    masks = {c: np.isin(gt.code[pg], _gt_codes(c))
+             & ((det.code[pd] == _CODE[c.lower()]) | det_small[pd]) for c in classes}
+    useful = np.logical_or.reduce(list(masks.values())) if masks else np.zeros(pg.size, bool)
+    pg, pd = pg[useful], pd[useful]
+    per_class = {c: np.flatnonzero(m[useful]) for c, m in masks.items()}
+    det_boxes, gt_boxes = camera_to_geometry_boxes(det.cam), camera_to_geometry_boxes(gt.cam)
+    bev, iou3 = pair_overlaps_bev_3d(det_boxes, gt_boxes, pd, pg)
+    overlaps = {"bbox": image_overlap_aligned(det.bbox[pd], gt.bbox[pg], criterion=-1),
+                "bev": bev, "3d": iou3}
+    return pg, pd, per_class, overlaps
 
 
 def _dontcare_ratio(det: _Annos, dc: _Annos) -> np.ndarray:

@@ -3,18 +3,19 @@
 Shapes: N input rows, M output rows, Cin / Cout channels, K kernel offsets,
 P rulebook pairs (see :mod:`parta2.sparse.rulebook`).
 
-Forward, per offset group of the rulebook: gather the input rows of its pairs
-(``index_select``), one ``mm`` per offset with ``W[k]`` (Cin, Cout), then one
-``index_add_`` into the output rows; the submanifold centre offset is a single
+Forward, per group of rulebook pairs (a few offsets, <= 16 MB of rows): gather the
+input rows (``index_select``), one ``mm`` per offset with ``W[k]`` (Cin, Cout),
+then scatter-add into the output rows as ``out.addmm_(S, y)`` with a cached 0/1
+sparse CSR matrix ``S`` (targets x pairs); the submanifold centre offset is one
 dense ``x @ W[centre]``. Backward runs the same pairs the other way for the input
 gradient, and reduces the weight gradient over fixed ``chunk``-row blocks with
 one ``bmm`` per group followed by an in-order ``index_add_``.
 
 Determinism (CPU): every GEMM reduces over at most ``MAX_REDUCTION`` (<= 256)
-elements, which MKL never splits across threads, and every accumulation across
-pairs is an ``index_add_`` whose per-row order is fixed, so outputs and
-gradients are bitwise identical for any ``torch.set_num_threads`` (tested for 1
-vs 2 threads). On CUDA ``index_add_`` uses atomics and is not deterministic.
+elements, which MKL never splits across threads; the CSR scatter sums each target
+row in a fixed order in one thread; chunk partial sums are added in index order.
+So outputs and gradients are bitwise identical for any ``torch.set_num_threads``
+(tested for 1 vs 2 threads). On CUDA no such guarantee is made.
 
 float16/bfloat16 features are computed in float32 and rounded once at the end.
 """
@@ -30,9 +31,10 @@ __all__ = ["sparse_conv", "sparse_max_pool"]
 # Largest GEMM reduction (channels) done in one call; larger ones are split into in-order
 # addmm's. MKL keeps reductions <= 432 in one thread (measured on AVX-512, float32/64).
 MAX_REDUCTION = 256
-# Pair rows gathered at once: keeps the gathered blocks well below glibc's 32 MB mmap
-# threshold (fresh page faults cost more than the gather itself) and cache friendly.
-GROUP_ROWS = 1 << 15
+# Elements per gathered block (16 MB in float32): keeps every temporary below glibc's 32 MB
+# mmap threshold, above which each allocation is fresh pages (the page faults cost more than
+# the gather itself).
+GROUP_ELEMENTS = 1 << 22
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -79,30 +81,41 @@ def _weight_slices(weight: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return weight.to(dtype).reshape(cout, -1, cin).permute(1, 2, 0).contiguous()
 
 
+def _group_rows(rb: Rulebook, channels: int) -> int:
+    """Pair rows per group: blocks of <= GROUP_ELEMENTS elements, a multiple of the chunk."""
+    rows = max(rb.chunk, GROUP_ELEMENTS // max(channels, 1))
+    return rows // rb.chunk * rb.chunk
+
+
 class _SparseConvFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, features, weight, bias, rulebook: Rulebook):
+        rb = rulebook
         dtype = _compute_dtype(features.dtype)
         x = features.to(dtype).contiguous()
         w = _weight_slices(weight, dtype)  # (K, Cin, Cout)
-        cout = w.shape[2]
-        out = x.new_zeros(rulebook.num_out + 1, cout)  # last row: sink of padding pairs
-        if rulebook.identity_offset is not None and x.shape[0]:
-            _mm(x, w[rulebook.identity_offset], out[: rulebook.num_out])
+        cin, cout = w.shape[1], w.shape[2]
+        if rb.identity_offset is not None and x.shape[0]:
+            out = x.new_empty(rb.num_out, cout)
+            _mm(x, w[rb.identity_offset], out)
+        else:
+            out = x.new_zeros(rb.num_out, cout)
         if bias is not None:
-            out[: rulebook.num_out] += bias.to(dtype)
-        if rulebook.num_pairs:
-            x_pad = _pad_rows(x, x.shape[0] + 1)
-            for start, stop, segs in rulebook.groups(GROUP_ROWS):
-                xg = x_pad.index_select(0, rulebook.in_rows[start:stop])
+            out += bias.to(dtype)
+        if rb.num_pairs:
+            x_pad = _pad_rows(x, x.shape[0] + 1)  # row N: zero, read by padding pairs
+            max_rows = _group_rows(rb, max(cin, cout))
+            scatter = rb.scatter_matrices(max_rows, "out", dtype)
+            for (start, stop, segs), s_out in zip(rb.groups(max_rows), scatter):
+                xg = x_pad.index_select(0, rb.in_rows[start:stop])  # (rows, Cin)
                 yg = x.new_empty(stop - start, cout)
                 for k, a, b in segs:
                     _mm(xg[a:b], w[k], yg[a:b])
-                out.index_add_(0, rulebook.out_rows[start:stop], yg)
-        ctx.rulebook = rulebook
+                out.addmm_(s_out, yg)  # out[out_rows] += yg
+        ctx.rulebook = rb
         ctx.has_bias = bias is not None
         ctx.save_for_backward(features, weight)
-        return out[: rulebook.num_out].to(features.dtype)
+        return out.to(features.dtype)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -116,29 +129,35 @@ class _SparseConvFunction(torch.autograd.Function):
         wt = w.transpose(1, 2).contiguous()  # (K, Cout, Cin)
         g = grad_out.to(dtype).contiguous()  # (M, Cout)
         k_vol, cin, cout = w.shape
-        dx = x.new_zeros(rb.num_in + 1, cin) if need_x else None
-        dw = x.new_zeros(k_vol, cin * cout) if need_w else None
-        if rb.identity_offset is not None and x.shape[0]:
-            if need_x:
-                _mm(g, wt[rb.identity_offset], dx[: rb.num_in])
-            if need_w:
+        dx = dw = None
+        if need_x:
+            if rb.identity_offset is not None and x.shape[0]:
+                dx = x.new_empty(rb.num_in, cin)
+                _mm(g, wt[rb.identity_offset], dx)
+            else:
+                dx = x.new_zeros(rb.num_in, cin)
+        if need_w:
+            dw = x.new_zeros(k_vol, cin * cout)
+            if rb.identity_offset is not None and x.shape[0]:
                 dw[rb.identity_offset] += tn_mm_det(x, g, rb.chunk).view(-1)
         if rb.num_pairs and (need_x or need_w):
             g_pad = _pad_rows(g, g.shape[0] + 1)
             x_pad = _pad_rows(x, x.shape[0] + 1) if need_w else None
-            for start, stop, segs in rb.groups(GROUP_ROWS):
-                gg = g_pad.index_select(0, rb.out_rows[start:stop])
+            max_rows = _group_rows(rb, max(cin, cout))
+            scatter = rb.scatter_matrices(max_rows, "in", dtype) if need_x else None
+            for i, (start, stop, segs) in enumerate(rb.groups(max_rows)):
+                gg = g_pad.index_select(0, rb.out_rows[start:stop])  # (rows, Cout)
                 if need_x:
                     dxg = x.new_empty(stop - start, cin)
                     for k, a, b in segs:
                         _mm(gg[a:b], wt[k], dxg[a:b])
-                    dx.index_add_(0, rb.in_rows[start:stop], dxg)
+                    dx.addmm_(scatter[i], dxg)  # dx[in_rows] += dxg
                 if need_w:
                     xg = x_pad.index_select(0, rb.in_rows[start:stop])
                     part = _chunked_tn(xg, gg, rb.chunk)  # (nc, Cin, Cout)
                     c0, c1 = start // rb.chunk, stop // rb.chunk
                     dw.index_add_(0, rb.chunk_offsets[c0:c1], part.view(c1 - c0, -1))
-        grad_x = dx[: rb.num_in].to(features.dtype) if need_x else None
+        grad_x = dx.to(features.dtype) if need_x else None
         grad_w = None
         if need_w:
             grad_w = dw.view(k_vol, cin, cout).permute(2, 0, 1).reshape(weight.shape)

@@ -28,6 +28,7 @@ fixed order (thread-count independent; see :mod:`parta2.sparse.functional`).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -121,6 +122,36 @@ class Rulebook:
             out.append((g_start, g_stop, cur))
         self._groups[max_rows] = out
         return out
+
+    def scatter_matrices(self, max_rows: int, side: str, dtype: torch.dtype) -> list:
+        """Per row group of :meth:`groups`: a sparse CSR (targets, group rows) 0/1 matrix that
+        sums the group's pair rows into their output rows (``side="out"``, M targets) or input
+        rows (``side="in"``, N targets); padding pairs are left out.
+
+        ``target.addmm_(S, values)`` is the scatter-add: row-parallel (each target row sums its
+        pairs in a fixed order), so deterministic, and ~1.5x faster than ``index_add_`` on the
+        CPU, which radix-sorts its index on every call."""
+        key = (max_rows, side, dtype)
+        cached = self._tables.get(key)
+        if cached is not None:
+            return cached
+        rows = self.out_rows if side == "out" else self.in_rows
+        n_target = self.num_out if side == "out" else self.num_in
+        mats = []
+        for start, stop, _ in self.groups(max_rows):
+            r = rows[start:stop]
+            order = torch.argsort(r, stable=True)  # padding (= n_target) sorts last
+            counts = torch.bincount(r, minlength=n_target + 1)[:n_target]
+            crow = torch.zeros(n_target + 1, dtype=torch.int64, device=r.device)
+            torch.cumsum(counts, 0, out=crow[1:])
+            nnz = int(crow[-1])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
+                mats.append(torch.sparse_csr_tensor(
+                    crow, order[:nnz], torch.ones(nnz, dtype=dtype, device=r.device),
+                    size=(n_target, stop - start)))
+        self._tables[key] = mats
+        return mats
 
     def neighbour_table(self) -> torch.Tensor:
         """(M, K) int64: input row feeding output ``m`` through offset ``k``, else ``num_in``.

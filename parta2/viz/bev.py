@@ -257,7 +257,8 @@ def viz_from_args(args) -> int:
     Detections come from ``--checkpoint`` (run here; points coloured by the
     predicted part locations) or ``--det`` (KITTI result files; points in GT
     boxes coloured by their ground-truth part locations); with neither, the
-    ground truth alone is drawn.
+    ground truth alone is drawn. The checkpoint's stage-I proposals go into
+    the HTML page only (a toggle, off at first), not into the PNG.
     """
     from parta2.viz.sources import frame_ids, viz_frames
 
@@ -269,8 +270,8 @@ def viz_from_args(args) -> int:
                          det_dir=args.det):
         png = draw_bev(vf.points, gt_boxes=vf.gt_boxes, pred_boxes=vf.pred_boxes,
                        scores=vf.pred_scores, labels=vf.pred_names, part_locs=vf.part_locs,
-                       fg_scores=vf.fg_scores, proposals=vf.proposals,
-                       point_cloud_range=vf.point_cloud_range, title=vf.title,
+                       fg_scores=vf.fg_scores, point_cloud_range=vf.point_cloud_range,
+                       title=vf.title,
                        out_path=out / f"{vf.frame_id}_bev.png")
         written = [png]
         if args.html:
@@ -279,7 +280,8 @@ def viz_from_args(args) -> int:
             written.append(write_html(
                 out / f"{vf.frame_id}.html", vf.points, gt_boxes=vf.gt_boxes,
                 pred_boxes=vf.pred_boxes, scores=vf.pred_scores, labels=vf.pred_names,
-                part_locs=vf.part_locs, fg_scores=vf.fg_scores, title=vf.title))
+                part_locs=vf.part_locs, fg_scores=vf.fg_scores, proposals=vf.proposals,
+                title=vf.title))
         count += 1
         print(f"{vf.frame_id}: {len(vf.gt_boxes)} GT, "
               f"{0 if vf.pred_boxes is None else len(vf.pred_boxes)} predicted -> "

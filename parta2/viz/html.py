@@ -164,7 +164,7 @@ def html_page(data: dict) -> str:
 <div class="info" id="info"></div>
 <div class="info" id="renderer"></div>
 <div class="help">drag: orbit &middot; right/shift-drag: pan &middot; wheel: zoom &middot;
-r: reset &middot; t: top view &middot; p: part colours &middot; +/-: point size</div>
+r: reset &middot; t: top view &middot; p: part colours &middot; +/-: point size &middot; h: hide this panel</div>
 </div>
 <script type="application/json" id="parta2-data">{_json_for_script(data)}</script>
 <script>{JS}</script>

@@ -10,7 +10,8 @@ box edges as canvas paths). ``?renderer=2d`` / ``?renderer=webgl`` force one.
 
 Camera: an orbit around a target point, z up. Mouse: left-drag orbits,
 right- or shift-drag pans, the wheel zooms; keys ``r`` reset, ``t`` top view,
-``p`` part colours, ``+``/``-`` point size.
+``p`` part colours, ``+``/``-`` point size, ``h`` hides the control panel
+(``?panel=0`` starts without it, for clean screenshots).
 
 For tests the page reports on ``<body>``: ``data-renderer`` ("webgl" or "2d"),
 ``data-points`` (points drawn in the last frame), ``data-draws`` (frames
@@ -76,6 +77,8 @@ el('title').textContent = D.title;
 el('info').textContent = N + ' points, ' + D.gt.corners.length + ' GT, ' +
   D.pred.corners.length + ' predicted boxes';
 document.title = D.title;
+function showPanel(on) { el('panel').style.display = on ? '' : 'none'; }
+showPanel(params.get('panel') !== '0');
 
 // ---------------------------------------------------------------- matrices (column-major)
 function mul(a, b) {
@@ -315,6 +318,7 @@ window.addEventListener('keydown', function (e) {
   else if (e.key === 'p' && colPart) { S.part = !S.part; el('part').checked = S.part; }
   else if (e.key === '+' || e.key === '=') S.size = Math.min(8, S.size + 1);
   else if (e.key === '-') S.size = Math.max(1, S.size - 1);
+  else if (e.key === 'h') { showPanel(el('panel').style.display === 'none'); return; }
   else return;
   redraw();
 });

@@ -69,7 +69,8 @@ def _inside_own_box(points: np.ndarray, owner_box: np.ndarray, boxes: np.ndarray
 
 def test_object_points_lie_inside_their_boxes(frames):
     """>= 99 % of each labelled object's points are inside its box enlarged by 1 cm, both the
-    exact box and the one read back from the (2-decimal) label through the calibration."""
+    exact box and the one read back from the label through the calibration; without the
+    1 cm, all of them are."""
     checked = 0
     for f in frames:
         labelled = f.labelled
@@ -88,6 +89,7 @@ def test_object_points_lie_inside_their_boxes(frames):
             share = np.bincount(k[on], weights=inside, minlength=len(labelled)) / np.maximum(
                 counts, 1)
             assert np.all(share[counts > 0] >= 0.99), share
+            assert _inside_own_box(pts, k[on], boxes, 1e-5).all()
         checked += int((counts > 0).sum())
     assert checked > 300
     # the reference implementation agrees with parta2.geometry on one frame
@@ -123,7 +125,7 @@ def test_labelled_objects_do_not_overlap(frames):
 
 def test_labels_agree_with_the_calibration(frames):
     """2D boxes = projected corners clipped to the image; truncation = area outside;
-    alpha = ry - atan2(x, z); labels are exactly the 2-decimal numbers."""
+    alpha = ry - atan2(x, z); 2D fields have 2 decimals, 3D fields 4."""
     h, w = frames[0].image_size
     for f in frames:
         labelled = f.labelled
@@ -133,8 +135,10 @@ def test_labels_agree_with_the_calibration(frames):
         box = f.calib.boxes_to_image(rect)
         clip = f.calib.boxes_to_image(rect, image_size=(h, w))
         for k, o in enumerate(labelled):
-            for v in (o.truncated, o.alpha, *o.bbox, *o.dimensions, *o.location, o.rotation_y):
+            for v in (o.truncated, *o.bbox):
                 assert v == round(v, 2)
+            for v in (o.alpha, *o.dimensions, *o.location, o.rotation_y):
+                assert v == round(v, 4)
             assert 0.0 <= o.truncated <= 1.0 and -np.pi <= o.alpha <= np.pi
             assert o.bbox[0] < o.bbox[2] and o.bbox[1] < o.bbox[3]
             if not front[k]:
@@ -146,4 +150,4 @@ def test_labels_agree_with_the_calibration(frames):
             assert o.truncated == pytest.approx(1 - area / full, abs=0.005 + 1e-9)
             a = o.rotation_y - np.arctan2(o.location[0], o.location[2])
             d = (o.alpha - a + np.pi) % (2 * np.pi) - np.pi
-            assert abs(d) <= 0.011
+            assert abs(d) <= 2e-4

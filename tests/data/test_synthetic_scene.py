@@ -119,7 +119,7 @@ def test_truncation_and_2d_box_follow_the_projection():
         # alpha = ry - atan2(x, z), wrapped
         a = label.rotation_y - np.arctan2(label.location[0], label.location[2])
         a = (a + np.pi) % (2 * np.pi) - np.pi
-        assert abs((label.alpha - a + np.pi) % (2 * np.pi) - np.pi) <= 0.011
+        assert abs((label.alpha - a + np.pi) % (2 * np.pi) - np.pi) <= 2e-4
     k, label = _label_of(frame, beside)
     assert label.truncated > 0.5 and label.bbox[0] == 0.0
     index = frame.scene.objects.index(behind)
@@ -169,5 +169,6 @@ def test_templates_have_their_class_size(name):
         lo = t.box_center - t.box_size / 2
         hi = t.box_center + t.box_size / 2
         assert np.all(t.center - t.half >= lo - 1e-9) and np.all(t.center + t.half <= hi + 1e-9)
-        assert lo[2] == pytest.approx(0.0)  # resting on the ground
+        assert lo[2] == pytest.approx(-ob.LABEL_MARGIN_BOTTOM)  # resting on the ground
+        assert (t.center - t.half)[:, 2].min() == pytest.approx(0.0)
         assert len(t.kind) >= 4  # several primitives

@@ -355,3 +355,27 @@ def test_regression_every_gt_shares_its_detection(ref):
     result = evaluate(gts, dets, ["Car"])
     assert result["Car"]["AP_R11"]["bbox"] == pytest.approx([100 / 11] * 3, abs=TOL)
     assert result["Car"]["AP_R40"]["bbox"] == [0.0, 0.0, 0.0]
+
+
+def test_regression_ground_truth_as_detections_gives_100(ref):
+    """Spec §6.6 ([RI] bug): identical rotated boxes must have IoU 1, so GT used as
+    detections scores 100 in every metric (>= 41 GT per class: no R40 cap)."""
+    rng = np.random.default_rng(5)
+    gts, dets = [], []
+    for _ in range(45):
+        frame = []
+        for k, (cls, dims) in enumerate([("Car", (1.5, 1.6, 3.9)), ("Pedestrian", (1.7, 0.6, 0.8)),
+                                         ("Cyclist", (1.7, 0.6, 1.8))]):
+            x = -8.0 + 8.0 * k + rng.uniform(-1, 1)
+            frame.append(ref.gt(cls=cls, bbox=(300 * k + 10, 100, 300 * k + 110, 200),
+                                loc=(x, 1.6, 15 + rng.uniform(0, 30)), dims=dims,
+                                ry=rng.uniform(-np.pi, np.pi), alpha=rng.uniform(-3, 3)))
+        gts.append(frame)
+        dets.append([KittiObject(o.type, 0, 0, o.alpha, o.bbox, o.dimensions, o.location,
+                                 o.rotation_y, score=float(rng.random())) for o in frame])
+    result = evaluate(gts, dets, "Car Pedestrian Cyclist".split())
+    for key, entry in result.items():
+        for kind in ("AP_R11", "AP_R40"):
+            for m in ("bbox", "bev", "3d", "aos"):
+                assert entry[kind][m] == pytest.approx([100.0] * 3, abs=TOL), (key, kind, m)
+    assert evaluate(gts, dets, "Car")["Car"]["AP_R40"]["3d"] == pytest.approx([100.0] * 3)

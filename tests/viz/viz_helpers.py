@@ -16,7 +16,7 @@ CAR = np.array([[20.0, 2.0, -0.9, 3.9, 1.6, 1.56, 0.3]])  # one LiDAR box in fro
 CHROMIUM_FLAGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
     "--disable-background-networking", "--disable-component-update", "--disable-sync",
-    "--window-size=800,600", "--virtual-time-budget=3000",
+    "--disable-dev-shm-usage", "--window-size=800,600", "--virtual-time-budget=3000",
 ]
 
 

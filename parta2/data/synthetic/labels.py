@@ -29,8 +29,12 @@ Definitions (documented here once; the tests check them):
   of hand-built scenes. A target in view beyond that depth that the LiDAR sees
   becomes a ``DontCare`` region instead, as KITTI marks distant unlabelled
   objects. Labels come in scene order, DontCare lines last.
-- Numbers are rounded to 2 decimals, the precision of KITTI's label files,
-  so the in-memory objects equal what ``read_label`` returns.
+- Numbers: the image quantities (bbox, truncation) are rounded to 2 decimals
+  as in KITTI's files; the 3D ones (dimensions, location, rotation_y, alpha)
+  to 4, because 0.01 rad of rotation_y would move a truck's corners by 3 cm.
+  Files are written with exactly these digits (``write_label(...,
+  precision=None)``), so the in-memory objects equal what ``read_label``
+  returns.
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ from .scene import Scene
 NEAR_PLANE = 0.1  # m, rect z of the camera's near clipping plane
 OCC_PARTLY, OCC_LARGELY = 0.10, 0.50  # occluded-fraction bounds of levels 0 / 1
 LABEL_MAX_DEPTH = 70.0  # m; farther targets in view become DontCare
-DECIMALS = 2
+DECIMALS_2D, DECIMALS_3D = 2, 4
 # KITTI difficulty (spec §2): min 2D height (px, strictly greater), max occlusion, max truncation.
 DIFFICULTY = ((40.0, 0, 0.15), (25.0, 1, 0.30), (25.0, 2, 0.50))
 _EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
@@ -162,16 +166,15 @@ def make_labels(scene: Scene, scan: Scan, prims: PrimitiveSet, calib: Calibratio
     seen = vis.visible >= max(min_visible_rays, 0)
     labelled = in_view & (loc[:, 2] <= LABEL_MAX_DEPTH) & seen
     dontcare = in_view & (loc[:, 2] > LABEL_MAX_DEPTH) & (vis.visible > 0)
-    r = lambda x: float(np.round(x, DECIMALS))  # noqa: E731
+    r2 = lambda x: np.round(x, DECIMALS_2D)  # noqa: E731
+    r4 = lambda x: np.round(x, DECIMALS_3D)  # noqa: E731
     objects = []
     for k in np.nonzero(labelled)[0]:
         objects.append(KittiObject(
-            type=scene.objects[owners[k]].name, truncated=r(trunc[k]), occluded=int(vis.level[k]),
-            alpha=r(alpha[k]), bbox=np.round(bbox[k], DECIMALS),
-            dimensions=np.round(cam[k, [4, 5, 3]], DECIMALS), location=np.round(loc[k], DECIMALS),
-            rotation_y=r(ry[k])))
+            type=scene.objects[owners[k]].name, truncated=r2(trunc[k]), occluded=int(vis.level[k]),
+            alpha=r4(alpha[k]), bbox=r2(bbox[k]), dimensions=r4(cam[k, [4, 5, 3]]),
+            location=r4(loc[k]), rotation_y=r4(ry[k])))
     for k in np.nonzero(dontcare)[0]:
-        objects.append(KittiObject(type="DontCare", truncated=-1.0, occluded=-1,
-                                   bbox=np.round(bbox[k], DECIMALS)))
+        objects.append(KittiObject(type="DontCare", truncated=-1.0, occluded=-1, bbox=r2(bbox[k])))
     return FrameLabels(objects, boxes[labelled], owners[labelled], vis.points[labelled],
                        vis.occluded_fraction[labelled])

@@ -206,7 +206,9 @@ class Lidar:
             t[g], cos[g], refl[g], extra_drop[g] = tg[g], cg[g], rg[g], 0.0
             prim_of_ray[g] = -1
         # Fixed-size random draws keep the stream independent of the scene content.
-        noise = np.clip(rng.normal(0.0, 1.0, R), -cfg.noise_clip, cfg.noise_clip) * cfg.range_noise
+        noise = rng.normal(0.0, 1.0, R)  # truncated normal: tails redrawn uniformly
+        redraw = rng.uniform(-cfg.noise_clip, cfg.noise_clip, R)
+        noise = np.where(np.abs(noise) > cfg.noise_clip, redraw, noise) * cfg.range_noise
         u_drop = rng.random(R)
         i_noise = rng.normal(0.0, cfg.intensity_noise, R)
         valid = np.isfinite(t)

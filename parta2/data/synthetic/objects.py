@@ -5,10 +5,13 @@ centre, x along its heading (forward), y to its left, z up. Target classes
 (Car, Van, Truck, Pedestrian, Cyclist) take their *label* dimensions
 (l along x, w along y, h) from KITTI's class statistics and fill them with
 primitives shaped like the class; the label box is the tight axis-aligned box
-around the primitives, enlarged by ``LABEL_MARGIN`` on the sides and the top
-(not the bottom, which rests on the ground), so the 2 cm range noise of the
-sensor keeps the object's points inside its box (``LABEL_MARGIN`` = 2.5
-sigma; a KITTI annotator's box is not tighter than the point spread either).
+around the primitives, enlarged by ``LABEL_MARGIN`` on the sides and the top and by
+``LABEL_MARGIN_BOTTOM`` below (the box's bottom stays about at the ground), so
+the sensor's range noise (sigma 2 cm, truncated at 2 sigma) keeps the object's
+points inside its box: 4 cm along a ray moves a point at most 4 cm off a side
+face, and at most 4 cm x sin(24.9 deg) = 1.7 cm below the bottom on the
+steepest beam. (A KITTI annotator's box is not tighter than the point spread
+either.)
 
 Size statistics (m): KITTI training-set means +- std, clipped to the ranges
 of the brief: Car l 3.88+-0.43 [3.2, 4.7], w 1.63+-0.10 [1.4, 1.9],
@@ -27,7 +30,8 @@ import numpy as np
 
 from .primitives import BOX, CYL_Y, CYL_Z, ELLIPSOID
 
-LABEL_MARGIN = 0.05  # m added to each side and the top of the tight box (2.5 x range noise)
+LABEL_MARGIN = 0.05  # m added to each side and the top of the tight box (> 2 x range noise)
+LABEL_MARGIN_BOTTOM = 0.02  # m below the tight box (steepest beam's share of the noise)
 TARGET_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
 
 # (mean, std, lo, hi) for l, w, h.
@@ -96,7 +100,7 @@ class _Builder:
         half = np.array([r[2] for r in self.rows], float)
         lo = (center - half).min(axis=0)
         hi = (center + half).max(axis=0)
-        lo = lo - np.array([margin, margin, 0.0])
+        lo = lo - np.array([margin, margin, min(margin, LABEL_MARGIN_BOTTOM)])
         hi = hi + margin
         return Template(self.name, kind, center, half,
                         np.array([r[3] for r in self.rows]), np.array([r[4] for r in self.rows]),
@@ -116,7 +120,7 @@ def _paint(rng):
 def car(rng: np.random.Generator, size=None, name: str = "Car") -> Template:
     """Body, glass cabin with a roof, four wheels (Car; also the base of Van)."""
     l, w, h = size or sample_size(name, rng)
-    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN
+    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN - LABEL_MARGIN_BOTTOM
     b = _Builder(name)
     paint = _paint(rng)
     rw = float(min(rng.uniform(0.29, 0.35), 0.24 * H))
@@ -140,7 +144,7 @@ def car(rng: np.random.Generator, size=None, name: str = "Car") -> Template:
 def van(rng: np.random.Generator, size=None) -> Template:
     """Lower body, tall box behind a short bonnet, four wheels."""
     l, w, h = size or sample_size("Van", rng)
-    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN
+    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN - LABEL_MARGIN_BOTTOM
     b = _Builder("Van")
     paint = float(rng.choice([0.2, 0.5, 0.7]))
     rw = 0.34
@@ -159,7 +163,7 @@ def van(rng: np.random.Generator, size=None) -> Template:
 def truck(rng: np.random.Generator, size=None) -> Template:
     """Cab, cargo box, chassis, three axles."""
     l, w, h = size or sample_size("Truck", rng)
-    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN
+    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN - LABEL_MARGIN_BOTTOM
     b = _Builder("Truck")
     rw = 0.5
     for x in (L / 2 - 1.3, -L / 2 + 1.2, -L / 2 + 2.5):
@@ -175,7 +179,7 @@ def truck(rng: np.random.Generator, size=None) -> Template:
 def pedestrian(rng: np.random.Generator, size=None) -> Template:
     """Two legs (mid-stride), two arms (swinging), torso, head."""
     l, w, h = size or sample_size("Pedestrian", rng)
-    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN
+    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN - LABEL_MARGIN_BOTTOM
     b = _Builder("Pedestrian")
     cloth_lo = float(rng.uniform(0.08, 0.4))
     cloth_hi = float(rng.uniform(0.1, 0.5))
@@ -200,7 +204,7 @@ def pedestrian(rng: np.random.Generator, size=None) -> Template:
 def cyclist(rng: np.random.Generator, size=None) -> Template:
     """Bicycle (two thin wheels, frame, handlebar) and rider (legs, torso, arms, head)."""
     l, w, h = size or sample_size("Cyclist", rng)
-    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN
+    L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN - LABEL_MARGIN_BOTTOM
     b = _Builder("Cyclist")
     r = min(0.34, L / 4.4)
     for s in (1, -1):

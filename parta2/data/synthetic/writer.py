@@ -3,7 +3,7 @@
 Layout (DESIGN §7)::
 
     OUT/training/velodyne/NNNNNN.bin   (N,4) float32 full 360 deg sweep
-    OUT/training/label_2/NNNNNN.txt    KITTI labels (2 decimals), DontCare last
+    OUT/training/label_2/NNNNNN.txt    KITTI labels (2D fields 2 decimals, 3D 4), DontCare last
     OUT/training/calib/NNNNNN.txt      KITTI 2011_09_26 calibration
     OUT/training/image_2/NNNNNN.png    optional: the sweep projected into camera 2
     OUT/ImageSets/train.txt, val.txt   frame ids (a seeded random split)
@@ -64,13 +64,24 @@ def _colormap() -> np.ndarray:
     return (matplotlib.colormaps["turbo"](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.uint8)
 
 
+def _project(calib, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``calib.lidar_to_image`` written out elementwise: for (N,3) @ (3,3) products
+    OpenBLAS's thread start-up costs more than the arithmetic on a busy machine."""
+    c = calib
+    lidar_to_rect = np.vstack([c.R0_rect @ c.Tr_velo_to_cam, [0.0, 0.0, 0.0, 1.0]])
+    m = c.P2 @ lidar_to_rect  # (3,4) LiDAR -> homogeneous pixels
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    hom = [m[i, 0] * x + m[i, 1] * y + m[i, 2] * z + m[i, 3] for i in range(3)]
+    return np.stack([hom[0] / hom[2], hom[1] / hom[2]], 1), hom[2] - c.P2[2, 3]
+
+
 def render_image(frame: SimFrame) -> np.ndarray:
     """The sweep projected into camera 2: (H,W,3) uint8, colour = depth (near red,
     far blue, ``turbo`` map over 0.5-80 m), 2 x 3 px per point, nearer points on top."""
     h, w = frame.image_size
     img = np.zeros((h, w, 3), np.uint8)
     pts = frame.points[frame.points[:, 0] > 0, :3].astype(np.float64)
-    uv, depth = frame.calib.lidar_to_image(pts)
+    uv, depth = _project(frame.calib, pts)
     keep = (depth > IMAGE_MIN_DEPTH) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (
         uv[:, 1] < h)
     uv, depth = uv[keep], depth[keep]
@@ -92,7 +103,7 @@ def write_frame(root: Path, frame_id: str, frame: SimFrame, images: bool) -> Non
     """Write one frame's velodyne, label, calib (and image) files under ``root/training``."""
     split = root / "training"
     write_velodyne(split / "velodyne" / f"{frame_id}.bin", frame.points)
-    write_label(split / "label_2" / f"{frame_id}.txt", frame.objects, precision=2)
+    write_label(split / "label_2" / f"{frame_id}.txt", frame.objects)  # digits as rounded
     write_calib(split / "calib" / f"{frame_id}.txt", frame.calib)
     if images:
         path = split / "image_2" / f"{frame_id}.png"

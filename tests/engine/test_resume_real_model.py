@@ -1,0 +1,47 @@
+"""Exact resume with the real Part-A2 (configs/parta2_anchor_synth_small.yaml on a smaller
+grid): GT sampling, augmentation, voxel subsets, BatchNorm, sparse convolutions — stopped
+after one step and resumed, it ends bit-identical (CPU) to an uninterrupted two-step run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from parta2.engine.checkpoint import load_checkpoint
+from parta2.engine.config import load_config
+from parta2.engine.train import train
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "parta2_anchor_synth_small.yaml"
+SMALL = [
+    "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]", "data.max_voxels_train=3000",
+    "train.epochs=1", "train.batch_size=1", "train.eval_split=", "train.num_workers=0",
+    "train.log_every=1", "train.plot=false",
+]
+
+
+@pytest.fixture(scope="module")
+def prepared(synth_root):
+    from parta2.data.database import build_database
+
+    build_database(synth_root, split="train", progress=False)
+    return synth_root
+
+
+@pytest.mark.slow
+def test_real_model_resume_is_bit_exact(prepared, tmp_path):
+    cfg = load_config(CONFIG, SMALL)
+    assert cfg.data.sampler.enabled and cfg.data.augment.enabled
+    full = train(cfg, prepared, tmp_path / "full", progress=False)
+    assert full.finished and full.step == 2
+    train(cfg, prepared, tmp_path / "cut", progress=False, max_steps=1)
+    cut = train(cfg, prepared, tmp_path / "cut", progress=False, resume=True)
+    a, b = load_checkpoint(full.last_checkpoint), load_checkpoint(cut.last_checkpoint)
+    assert a["model"].keys() == b["model"].keys()
+    assert any("running_mean" in k for k in a["model"])  # BatchNorm statistics compared too
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    for i, state in a["optimizer"]["state"].items():
+        for k, v in state.items():
+            assert torch.equal(v, b["optimizer"]["state"][i][k]), (i, k)
