@@ -47,7 +47,8 @@ def frame_stats(frames) -> dict:
     labels = np.array([len(f.labelled) for f in frames])
     by_class = collections.Counter(o.type for f in frames for o in f.labelled)
     dontcare = sum(len(f.objects) - len(f.labelled) for f in frames)
-    evaluated = [o for f in frames for o in f.labelled if o.type in ("Car", "Pedestrian", "Cyclist")]
+    main_classes = ("Car", "Pedestrian", "Cyclist")
+    evaluated = [o for f in frames for o in f.labelled if o.type in main_classes]
     diff = collections.Counter(difficulty(o) for o in evaluated)
     occ = collections.Counter(o.occluded for f in frames for o in f.labelled)
     n_lab = max(int(labels.sum()), 1)

@@ -107,6 +107,11 @@ def cmd_viz(args) -> int:
     return viz_main(args)
 
 
+def cmd_ablate(args) -> int:
+    ablate_main = _need("parta2.engine.ablate", "ablate_from_args")
+    return ablate_main(args)
+
+
 def cmd_demo(args) -> int:
     demo_main = _need("parta2.engine.demo", "run_demo")
     return demo_main(Path(args.out), fast=args.fast)
@@ -186,6 +191,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True)
     s.add_argument("--html", action="store_true", help="also write interactive HTML pages")
     s.set_defaults(func=cmd_viz)
+
+    s = sub.add_parser("ablate", help="train the paper's ablation settings with equal budgets")
+    s.add_argument("--data", required=True, help="KITTI-layout dataset root (e.g. from parta2 synth)")
+    s.add_argument("--out", required=True, help="folder for the runs and the Markdown table")
+    s.add_argument("--budget", type=int, default=600, help="training iterations per setting")
+    s.add_argument("--config", default=None, help="base config (default: the small synthetic one)")
+    s.add_argument("--settings", default=None, help="comma-separated subset of setting names")
+    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    s.set_defaults(func=cmd_ablate)
 
     s = sub.add_parser("demo", help="synthesise data, train a small model, evaluate, draw")
     s.add_argument("--out", default="demo_out")

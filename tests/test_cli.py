@@ -5,7 +5,7 @@ import sys
 
 from parta2.cli import build_parser, main
 
-SUBCOMMANDS = ["synth", "prepare", "train", "evaluate", "eval", "detect", "viz", "demo"]
+SUBCOMMANDS = ["synth", "prepare", "train", "evaluate", "eval", "detect", "viz", "ablate", "demo"]
 
 
 def test_help_lists_subcommands():

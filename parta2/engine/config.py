@@ -76,8 +76,9 @@ class TrainConfig:
             ``GradScaler``); ignored on CPU.
         cpu_bf16: on CPU, ``torch.autocast("cpu", bfloat16)``; off by default
             (see benchmarks/RESULTS.md for whether it helps).
-        sync_bn: with several processes, convert BatchNorm layers to
-            ``torch.nn.SyncBatchNorm``.
+        sync_bn: with several CUDA processes, convert BatchNorm layers to
+            ``torch.nn.SyncBatchNorm`` (torch supports it on CUDA only; ignored on
+            CPU with a note in log.txt).
         find_unused_parameters: DistributedDataParallel's flag; needed when
             some parameters get no gradient in a step.
         dist_timeout_min: collective-operation timeout with several processes

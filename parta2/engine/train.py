@@ -209,6 +209,7 @@ class TrainResult:
         epoch: epochs completed; step: optimiser steps taken in total (skipped ones included).
         finished: all epochs done (False: stopped by ``max_steps`` or a signal).
         metrics: the last evaluation's flat metrics ({} if none).
+        rank: this process's rank (0 alone, or the main process of several).
     """
 
     run_dir: Path
@@ -218,6 +219,7 @@ class TrainResult:
     step: int
     finished: bool
     metrics: dict = field(default_factory=dict)
+    rank: int = 0
 
 
 def _config_diff(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -258,7 +260,11 @@ class _Trainer:
         seed_everything(tcfg.seed)  # identical initial weights on every rank
         model = self.components.build_model(cfg).to(self.device)
         if self.dist.enabled and tcfg.sync_bn:
-            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+            if self.device.type == "cuda":
+                model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+            else:
+                self.log.info("train.sync_bn ignored: torch's SyncBatchNorm needs CUDA; on CPU "
+                              "each process normalises with its own batch statistics")
         self.model = model
         self.optimizer = build_optimizer(model, tcfg)
         self.train_set = self.components.build_dataset(cfg, self.data_root, "train", True)
@@ -467,7 +473,8 @@ class _Trainer:
             self.log.info(f"finished {tcfg.epochs} epochs ({step} steps)")
         best = self.ckpt_dir / "best.pt"
         return TrainResult(self.run_dir, self.ckpt_dir / "last.pt",
-                           best if best.exists() else None, epoch, step, finished, self.metrics)
+                           best if best.exists() else None, epoch, step, finished, self.metrics,
+                           self.dist.rank)
 
     def _train_step(self, batch, bar, epoch: int, step: int) -> None:
         """:meth:`step` plus the scheduler, non-finite bookkeeping and logging (``step``: 1-based)."""
@@ -557,7 +564,7 @@ def train_from_args(args) -> int:
         overrides.append(f"train.batch_size={args.batch_size}")
     cfg = load_config(args.config, overrides)
     result = train(cfg, Path(args.data), Path(args.out), resume=args.resume, device=args.device)
-    if result.finished:
+    if result.finished and result.rank == 0:
         print(f"run folder: {result.run_dir}  (last: {result.last_checkpoint}"
               + (f", best: {result.best_checkpoint})" if result.best_checkpoint else ")"))
     return 0

@@ -31,10 +31,10 @@ __all__ = ["sparse_conv", "sparse_max_pool"]
 # Largest GEMM reduction (channels) done in one call; larger ones are split into in-order
 # addmm's. MKL keeps reductions <= 432 in one thread (measured on AVX-512, float32/64).
 MAX_REDUCTION = 256
-# Elements per gathered block (16 MB in float32): keeps every temporary below glibc's 32 MB
+# Elements per gathered block (4 MB in float32): keeps every temporary below glibc's 32 MB
 # mmap threshold, above which each allocation is fresh pages (the page faults cost more than
 # the gather itself).
-GROUP_ELEMENTS = 1 << 22
+GROUP_ELEMENTS = 1 << 20
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:

@@ -23,7 +23,8 @@ FRAMES = 3
 
 
 def _files(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    files = sorted(p for p in root.rglob("*") if p.is_file())
+    return {str(p.relative_to(root)): p.read_bytes() for p in files}
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +84,8 @@ def test_other_seed_other_world():
 
 def test_split_ids():
     train, val = split_ids(10, 0.3, 0)
-    assert len(val) == 3 and len(train) == 7 and sorted(train + val) == [f"{i:06d}" for i in range(10)]
+    assert len(val) == 3 and len(train) == 7
+    assert sorted(train + val) == [f"{i:06d}" for i in range(10)]
     assert split_ids(10, 0.3, 0) == (train, val) and split_ids(10, 0.3, 1) != (train, val)
     assert split_ids(2, 0.1, 0)[1] != [] and split_ids(2, 0.9, 0)[0] != []
     assert split_ids(4, 0.0, 0)[1] == [] and split_ids(4, 1.0, 0)[0] == []

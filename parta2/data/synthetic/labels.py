@@ -126,7 +126,8 @@ def project_boxes(boxes: np.ndarray, calib: Calibration, image_size=IMAGE_SIZE):
     any_valid = valid.any(axis=1)
     cw, ch = clipped[:, 2] - clipped[:, 0], clipped[:, 3] - clipped[:, 1]
     in_view = any_valid & (cw > 0) & (ch > 0)
-    area_u = np.where(in_view, (unclipped[:, 2] - unclipped[:, 0]) * (unclipped[:, 3] - unclipped[:, 1]), 1)
+    full = (unclipped[:, 2] - unclipped[:, 0]) * (unclipped[:, 3] - unclipped[:, 1])
+    area_u = np.where(in_view, full, 1.0)
     trunc = np.where(in_view, 1.0 - (cw * ch) / np.maximum(area_u, 1e-12), 1.0)
     return unclipped, clipped, np.clip(trunc, 0.0, 1.0), in_view
 

@@ -177,8 +177,8 @@ def random_scene(rng: np.random.Generator) -> Scene:
             heading = 0.0
         else:
             v, heading = st.lanes_left - 0.7, np.pi
-        put(ob.cyclist(rng), u, v + float(rng.normal(0, 0.15)), heading + float(rng.normal(0, 0.05)),
-            0.3)
+        put(ob.cyclist(rng), u, v + float(rng.normal(0, 0.15)),
+            heading + float(rng.normal(0, 0.05)), 0.3)
 
     # Pedestrians on the sidewalks (some in pairs) and on the zebra crossing.
     for _ in range(int(rng.poisson(3.5))):

@@ -63,7 +63,7 @@ class LidarConfig:
     columns: int = 2083
     max_range: float = 120.0
     range_noise: float = 0.02  # m, sigma
-    noise_clip: float = 2.0  # the Gaussian is truncated at this many sigma (inside the label margin)
+    noise_clip: float = 2.0  # Gaussian truncated at this many sigma (inside the label margin)
     dropout: float = 0.03  # base probability of no return
     far_dropout: float = 0.35  # extra no-return probability at max range for a black surface
     intensity_noise: float = 0.1  # relative sigma

@@ -134,8 +134,8 @@ def car(rng: np.random.Generator, size=None, name: str = "Car") -> Template:
     cab_x = -L * float(rng.uniform(0.0, 0.08))
     inset = float(rng.uniform(0.06, 0.12))
     roof = 0.05
-    b.box((cab_x - cab_len / 2, -W / 2 + inset, belt), (cab_x + cab_len / 2, W / 2 - inset, H - roof),
-          0.08, drop=0.4)
+    b.box((cab_x - cab_len / 2, -W / 2 + inset, belt),
+          (cab_x + cab_len / 2, W / 2 - inset, H - roof), 0.08, drop=0.4)
     b.box((cab_x - cab_len / 2 + 0.1, -W / 2 + inset + 0.05, H - roof),
           (cab_x + cab_len / 2 - 0.1, W / 2 - inset - 0.05, H), paint)
     return b.build(LABEL_MARGIN)
@@ -219,11 +219,11 @@ def cyclist(rng: np.random.Generator, size=None) -> Template:
     saddle = 0.5 * H
     b.box((seat_x - 0.1, -0.16, r - 0.05), (seat_x + 0.25, 0.16, saddle), cloth)  # legs
     sh = 0.82 * H
-    b.add(ELLIPSOID, (seat_x + 0.18, 0.0, (saddle + sh) / 2 + 0.03), (0.26, 0.18, (sh - saddle) / 2 + 0.06),
-          cloth)
+    b.add(ELLIPSOID, (seat_x + 0.18, 0.0, (saddle + sh) / 2 + 0.03),
+          (0.26, 0.18, (sh - saddle) / 2 + 0.06), cloth)
     for s in (1, -1):  # arms from the shoulders to the handlebar
-        b.box((seat_x + 0.25, s * (W / 2 - 0.09) - 0.04, bar_z), (bar_x, s * (W / 2 - 0.09) + 0.04, sh),
-              cloth)
+        arm_y = s * (W / 2 - 0.09)
+        b.box((seat_x + 0.25, arm_y - 0.04, bar_z), (bar_x, arm_y + 0.04, sh), cloth)
     b.add(ELLIPSOID, (seat_x + 0.33, 0.0, H - 0.115), (0.11, 0.09, 0.115), 0.3)
     return b.build(LABEL_MARGIN)
 

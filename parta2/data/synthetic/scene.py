@@ -99,7 +99,8 @@ class Scene:
         box = np.array([x + c * bc[0] - s * bc[1], y + s * bc[0] + c * bc[1], z + bc[2],
                         size[0], size[1], size[2], heading])
         rects, zr = template.footprints()
-        feet = np.stack([x + c * rects[:, 0] - s * rects[:, 1], y + s * rects[:, 0] + c * rects[:, 1],
+        feet = np.stack([x + c * rects[:, 0] - s * rects[:, 1],
+                         y + s * rects[:, 0] + c * rects[:, 1],
                          rects[:, 2] + 2 * clearance, rects[:, 3] + 2 * clearance,
                          np.full(len(rects), heading)], 1)
         zr = zr + z
