@@ -3,8 +3,8 @@
 description: "Part-A2-free, small synthetic grid (CPU), paper architecture"
 data:
   classes: [Car, Pedestrian, Cyclist]
-  point_cloud_range: [0.0, -20.48, -3.0, 40.96, 20.48, 1.0]
-  voxel_size: [0.16, 0.16, 0.1]        # grid 256 x 256 x 40 (z stays 40: BEV height 2)
+  point_cloud_range: [0.0, -20.0, -3.0, 40.0, 20.0, 1.0]
+  voxel_size: [0.1, 0.1, 0.1]          # grid 400 x 400 x 40 (z stays 40: BEV height 2); BEV 50 x 50, 0.8 m cells
   max_points_per_voxel: 5
   max_voxels_train: 16000
   max_voxels_test: 40000

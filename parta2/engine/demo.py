@@ -7,9 +7,9 @@
    its val split during training;
 3. ``OUT/eval``: ``best.pt`` evaluated on val — KITTI result files,
    ``kitti_table.txt``, ``metrics.json`` (AP, recall, part error);
-4. ``OUT/pictures``: BEV pictures of a few val frames (points, GT boxes green,
-   detections red), with ``parta2.viz.bev`` when it is built, else a
-   minimal matplotlib drawing;
+4. ``OUT/pictures``: BEV pictures and interactive HTML pages of a few val
+   frames (``parta2 viz``: points coloured by predicted part location, GT
+   boxes green, detections in class colours);
 5. a summary: where everything is, the Car 3D AP (R40, moderate) and the time.
 
 ``--fast`` is a smoke test of the same path (a few frames, a few steps);
@@ -75,59 +75,17 @@ def _prepare_out(out: Path) -> None:
     (out / _MARKER).write_text("parta2 demo output; `parta2 demo` may replace this folder\n")
 
 
-def draw_bev(path: Path, points, gt_boxes, det_boxes, det_scores, det_names,
-             point_cloud_range) -> None:
-    """A minimal BEV PNG: points (grey, by height), GT boxes (green), detections (red + score)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import torch
-
-    from parta2.geometry import boxes_to_bev_corners
-
-    x0, y0, _, x1, y1, _ = point_cloud_range
-    fig, ax = plt.subplots(figsize=(8, 8 * (y1 - y0) / (x1 - x0)))
-    keep = ((points[:, 0] >= x0) & (points[:, 0] < x1) & (points[:, 1] >= y0)
-            & (points[:, 1] < y1))
-    p = points[keep]
-    ax.scatter(p[:, 0], p[:, 1], s=0.2, c=p[:, 2], cmap="Greys", vmin=-2.5, vmax=1.0)
-    for boxes, colour in ((gt_boxes, "tab:green"), (det_boxes, "tab:red")):
-        if len(boxes):
-            corners = boxes_to_bev_corners(torch.as_tensor(boxes).double()).numpy()  # (K, 4, 2)
-            for c in corners:
-                ring = list(c) + [c[0]]
-                ax.plot([q[0] for q in ring], [q[1] for q in ring], color=colour, lw=1.0)
-    for box, score, name in zip(det_boxes, det_scores, det_names):
-        ax.text(box[0], box[1], f"{name[:3]} {score:.2f}", color="tab:red", fontsize=6)
-    ax.set_xlim(x0, x1)
-    ax.set_ylim(y0, y1)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m, forward)")
-    ax.set_ylabel("y (m, left)")
-    ax.set_title(f"{path.stem}: GT green, detections red")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def _pictures(out: Path, checkpoint: Path, data: Path, plan: DemoPlan) -> list[Path]:
-    """BEV pictures of the first val frames with the checkpoint's detections."""
-    from parta2.data.kitti import KittiDataset
-    from parta2.engine.inference import Detector
+    """BEV pictures (``parta2 viz``) of the first val frames with the checkpoint's detections."""
+    from argparse import Namespace
 
-    det = Detector.from_checkpoint(checkpoint, device="cpu")
-    ds = KittiDataset(data, "val", det.class_names, det.cfg.data, training=False)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for i in range(min(plan.pictures, len(ds))):
-        frame = ds[i]
-        d = det.detect(frame.points, frame_id=frame.frame_id)  # frame is already FOV-cropped
-        path = out / f"bev_{frame.frame_id}.png"
-        draw_bev(path, frame.points, frame.gt_boxes, d.boxes.numpy(), d.scores.tolist(),
-                 d.label_names, det.cfg.data.point_cloud_range)
-        written.append(path)
-    return written
+    from parta2.data.kitti import read_split
+    from parta2.viz.bev import viz_from_args
+
+    ids = read_split(data / "ImageSets" / "val.txt")[: plan.pictures]
+    viz_from_args(Namespace(checkpoint=str(checkpoint), det=None, data=str(data), split="val",
+                            frames=",".join(ids), out=str(out), html=True))
+    return [out / f"{i}_bev.png" for i in ids]
 
 
 def run_demo(out: Path, fast: bool = False) -> int:

@@ -320,7 +320,7 @@ class _Trainer:
         path = self.ckpt_dir / "last.pt"
         if not path.is_file():
             raise CheckpointError(f"--resume: nothing to resume, {path} does not exist")
-        ckpt = load_checkpoint(path, map_location=self.device)
+        ckpt = load_checkpoint(path)  # CPU: RNG states must stay CPU tensors; load_state_dict moves the rest
         diff = _config_diff(ckpt["config"], config_to_dict(self.cfg))
         if diff:
             self.log.info("resuming with a changed config (the run will differ from an "

@@ -254,14 +254,15 @@ class BEVEncoder(nn.Module):
         self.conv_out = SparseConvBlock(conv, cfg.bev_channels, norm)
 
     def forward(self, encoded: sp.SparseTensor) -> Tensor:
-        x = self.conv_out(encoded)
-        dense = x.dense()  # (B, C, D8, H8, W8)
-        b, c, d, h, w = dense.shape
+        z_in = int(encoded.spatial_shape[0])
+        d = (z_in - 3) // 2 + 1  # kernel 3, stride 2, padding 0 along z
         if d != self.height:
             raise ValueError(
-                f"BEV map has height {d}, the config expects {self.height} "
+                f"BEV map has height {d} (encoder z size {z_in}), the config expects {self.height} "
                 f"(backbone.bev_height); a z grid of 40..55 voxels gives height 2"
             )
+        dense = self.conv_out(encoded).dense()  # (B, C, D8, H8, W8)
+        b, c, d, h, w = dense.shape
         return dense.reshape(b, c * d, h, w)
 
 

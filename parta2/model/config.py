@@ -294,6 +294,18 @@ class RoIHeadConfig:
         score_threshold: final detections below it are dropped (post-processing).
         nms_threshold: final rotated NMS IoU (paper 0.01).
         max_detections: final detections per frame.
+        downsample: the 2x2x2 sparse max-pool (stride 2) between the SubM convs
+            (paper: 14^3 -> 7^3; False = Table 4 row 2, no down-sampling). Needs
+            even pool sizes.
+        sample_by_class: match a RoI only with the GT boxes of its own class
+            (OpenPCDet ``SAMPLE_ROI_BY_EACH_CLASS``).
+        add_gt_rois: append the GT boxes to the RoIs before sampling in training
+            (detectron2 ``proposal_append_gt``; OpenPCDet's Part-A² does not: False).
+        part_score_threshold: pooled part locations of points whose segmentation
+            score is below this are zeroed (OpenPCDet ``SEG_MASK_SCORE_THRESH`` 0.3;
+            0 disables).
+        corner_loss_beta: smooth-L1 transition of the corner loss (OpenPCDet 1.0 m).
+        code_weights: per-residual weights of the refinement loss (all 1).
     """
 
     pool_size: tuple[int, int, int] = (14, 14, 14)
@@ -320,6 +332,25 @@ class RoIHeadConfig:
     score_threshold: float = 0.1
     nms_threshold: float = 0.01
     max_detections: int = 100
+    downsample: bool = True
+    sample_by_class: bool = True
+    add_gt_rois: bool = False
+    part_score_threshold: float = 0.3
+    corner_loss_beta: float = 1.0
+    code_weights: tuple[float, float, float, float, float, float, float] = (1.0,) * 7
+
+    def __post_init__(self) -> None:
+        if self.aggregation == "sparse_conv" and self.downsample and any(
+            int(n) % 2 for n in self.pool_size
+        ):
+            raise ValueError(
+                f"roi_head.pool_size {tuple(self.pool_size)} must be even with the 2x2x2 "
+                "down-sampling (set roi_head.downsample: false for odd sizes)"
+            )
+        if not 0.0 <= self.score_iou_lo < self.score_iou_hi:
+            raise ValueError("roi_head: need 0 <= score_iou_lo < score_iou_hi")
+        if self.roi_per_image < 1 or self.max_detections < 1:
+            raise ValueError("roi_head.roi_per_image and max_detections must be >= 1")
 
 
 @dataclass

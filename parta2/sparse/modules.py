@@ -248,7 +248,10 @@ class SparseMaxPool3d(SparseModule):
     """Max over the active inputs of each window; output sites as ``SparseConv3d``'s.
 
     Args (spconv's): kernel_size, stride=None (= kernel_size), padding=0, dilation=1,
-    indice_key=None (stores the pairs for a ``SparseInverseConv3d``)."""
+    indice_key=None (stores the pairs for a ``SparseInverseConv3d``).
+
+    Always runs on the torch engine: spconv's max pool starts from a zero buffer, i.e. returns
+    ``max(0, max over active inputs)`` -- the same only for non-negative features."""
 
     def __init__(self, kernel_size, stride=None, padding=0, dilation=1, indice_key=None):
         super().__init__()
@@ -258,7 +261,6 @@ class SparseMaxPool3d(SparseModule):
         self.padding = triple(padding, "padding")
         self.dilation = (1, 1, 1)
         self.indice_key = indice_key
-        self.backend: str | None = None
 
     def extra_repr(self) -> str:
         return f"kernel_size={self.kernel_size}, stride={self.stride}, padding={self.padding}"
@@ -266,9 +268,6 @@ class SparseMaxPool3d(SparseModule):
     def forward(self, x: SparseTensor) -> SparseTensor:
         if not isinstance(x, SparseTensor):
             raise TypeError(f"SparseMaxPool3d expects a SparseTensor, got {type(x).__name__}")
-        if _backend.resolve(self.backend, x.features) == "spconv":
-            from .spconv_bridge import spconv_forward
-            return spconv_forward(self, x)
         entry = _strided_entry(self, x)
         feats = sparse_max_pool(x.features, entry.rulebook)
         return SparseTensor(feats, entry.out_indices, entry.out_spatial_shape, x.batch_size,

@@ -3,7 +3,8 @@
 Each module gets a lazily built spconv twin (kept out of ``state_dict``) whose
 ``weight`` / ``bias`` *are* the module's parameters, so gradients land on the
 parta2 module. spconv's rulebooks are kept in ``indice_dict["__spconv__"]`` of the
-parta2 ``SparseTensor`` chain, so ``indice_key`` sharing works as in spconv.
+parta2 ``SparseTensor`` chain (the newest, since spconv copies the dict at every layer), so
+``indice_key`` sharing works as in spconv.
 Used only for CUDA tensors (see :mod:`parta2.sparse.backend`).
 """
 
@@ -13,7 +14,6 @@ from .modules import (
     SPCONV_DICT_KEY,
     SparseConv3d,
     SparseInverseConv3d,
-    SparseMaxPool3d,
     SubMConv3d,
 )
 from .tensor import SparseTensor
@@ -38,9 +38,6 @@ def from_spconv(t, indice_dict: dict | None = None) -> SparseTensor:
 def _make_twin(module):
     import spconv.pytorch as spc
 
-    if isinstance(module, SparseMaxPool3d):
-        return spc.SparseMaxPool3d(module.kernel_size, module.stride, module.padding,
-                                   indice_key=module.indice_key)
     bias = module.bias is not None
     if isinstance(module, SubMConv3d):
         twin = spc.SubMConv3d(module.in_channels, module.out_channels, module.kernel_size,
@@ -66,10 +63,9 @@ def _twin(module):
     if twin is None:
         twin = _make_twin(module)
         module.__dict__["_spconv_twin"] = twin
-    if not isinstance(module, SparseMaxPool3d):
-        twin.weight = module.weight
-        if module.bias is not None:
-            twin.bias = module.bias
+    twin.weight = module.weight
+    if module.bias is not None:
+        twin.bias = module.bias
     twin.train(module.training)
     return twin
 
@@ -77,6 +73,9 @@ def _twin(module):
 def spconv_forward(module, x: SparseTensor) -> SparseTensor:
     """``module(x)`` computed by spconv."""
     out = _twin(module)(to_spconv(x))
+    # spconv gives every output a *copy* of the input's indice_dict plus its own entry; keep the
+    # newest (a superset) as the chain's spconv dict.
+    x.indice_dict[SPCONV_DICT_KEY] = out.indice_dict
     if isinstance(module, SubMConv3d):
         return x.replace_feature(out.features)
     indices = out.indices.to(x.indices.dtype) if out.indices.dtype != x.indices.dtype \

@@ -1,0 +1,65 @@
+"""Part-A²-free: the bin coder round-trips every GT box from every one of its foreground points."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from model_testkit import CLASSES, car, make_batch, person, surface_frame
+
+from parta2.geometry import points_in_boxes
+from parta2.geometry.coders import BinCoder
+from parta2.model.config import FreeHeadConfig
+from parta2.model.free_head import FreeHead, mean_sizes_for
+from parta2.model.point_head import assign_point_targets
+from parta2.structures import PointOutputs
+
+
+def test_bin_coder_round_trips_every_box_from_every_foreground_point():
+    boxes = [car(6.0, 2.0, 0.0), car(12.0, -3.0, math.pi / 2 - 1e-3), car(18.0, 4.0, -2.9, l=4.6, w=1.9),
+             car(20.0, -6.0, math.pi - 1e-4), person(9.0, -1.0, 1.0), [15.0, 1.0, -0.86, 1.76, 0.6, 1.73, -1.2]]
+    labels = [1, 1, 1, 1, 2, 3]
+    batch = make_batch([surface_frame(boxes, labels, ground=500)], training=True)
+    t = assign_point_targets(batch.voxel_centers, batch.voxel_coords[:, 0], batch.gt_boxes, batch.gt_labels,
+                             (0.2, 0.2, 0.2))
+    fg = t.foreground
+    per_box = torch.bincount(points_in_boxes(batch.voxel_centers[fg], torch.tensor(boxes)), minlength=len(boxes))
+    assert bool((per_box > 10).all()), per_box  # every box has foreground points
+
+    cfg = FreeHeadConfig()
+    coder = BinCoder(cfg.loc_scope, cfg.loc_bin_size, cfg.num_heading_bins)
+    sizes = torch.tensor(mean_sizes_for(cfg, CLASSES))[t.labels[fg] - 1]
+    pts, gt = batch.voxel_centers[fg].double(), t.gt_boxes[fg].double()
+    bt = coder.encode(pts, gt, sizes.double())
+    assert bool(bt.in_range.all())
+    dec = coder.decode(pts, coder.targets_to_predictions(bt), sizes.double())
+    assert torch.allclose(dec[:, :6], gt[:, :6], atol=1e-6)
+    dh = torch.remainder(dec[:, 6] - gt[:, 6] + math.pi, 2 * math.pi) - math.pi
+    assert float(dh.abs().max()) < 1e-6
+
+
+def test_free_head_decode_uses_predicted_class_and_loss_is_zero_without_foreground():
+    cfg = FreeHeadConfig()
+    head = FreeHead(128, CLASSES, cfg)
+    p = 5
+    feats = torch.randn(p, 128, requires_grad=True)
+    seg = torch.full((p, 3), -5.0)
+    seg[:, 1] = 3.0  # every point says "Pedestrian"
+    pts = PointOutputs(batch_idx=torch.zeros(p, dtype=torch.int64), coords=torch.randn(p, 3), features=feats,
+                       seg_logits=seg, part_logits=torch.zeros(p, 3), seg_scores=torch.sigmoid(seg).max(1).values,
+                       part_locs=torch.full((p, 3), 0.5))
+    head.eval()
+    preds = head(feats)
+    assert preds.shape == (p, head.coder.num_channels)
+    boxes, scores, labels = head.decode(torch.zeros_like(preds), pts)
+    assert labels.tolist() == [2] * p
+    assert torch.allclose(boxes[:, 3:6], torch.tensor([0.8, 0.6, 1.73]).expand(p, 3))
+    assert torch.allclose(scores, torch.sigmoid(torch.tensor(3.0)).expand(p))
+    from parta2.model.point_head import PointTargets
+
+    t = PointTargets(labels=torch.zeros(p, dtype=torch.int64), gt_boxes=torch.zeros(p, 7),
+                     part_targets=torch.zeros(p, 3))
+    loss = head.loss(preds, pts, t)
+    assert float(loss.detach()) == 0.0
+    loss.backward()
+    assert feats.grad is not None and float(feats.grad.abs().sum()) == 0.0

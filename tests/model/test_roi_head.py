@@ -1,0 +1,231 @@
+"""Stage II in the detector: train/eval outputs, edge cases, pooling, post-processing, ablations."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+from model_testkit import CLASSES, CONFIGS, TINY_RANGE, car, make_batch, person, surface_frame
+
+from parta2.config import from_dict, load_yaml
+from parta2.geometry import iou_bev
+from parta2.model.config import ModelConfig, RoIHeadConfig
+from parta2.model.parta2 import build_model
+from parta2.model.roi_coder import to_canonical
+from parta2.model.roi_head import FCAggregation, RoIHead, SparseAggregation, pool_rois, postprocess
+from parta2.ops import roi_point_pairs
+from parta2.structures import Detections, Losses, PointOutputs
+
+TINY_BOXES = [car(5.0, 1.5, 0.3), person(9.0, -2.0, 1.0)]
+ROI_TERMS = {"roi_score", "roi_box", "roi_corner"}
+STAGE_ONE_TERMS = {"anchor": {"seg", "part", "rpn_cls", "rpn_box", "rpn_dir"},
+                   "free": {"seg", "part", "point_box"}}
+#: keeps the tests CPU-sized: fewer sampled RoIs (the architecture is the paper's)
+FAST_ROI = {"roi_per_image": 32}
+
+
+def full_config(variant: str, roi: dict | None = None, **overrides) -> ModelConfig:
+    """The small synthetic config's model section, both stages, with overrides."""
+    raw = load_yaml(CONFIGS / f"parta2_{variant}_synth_small.yaml")["model"]
+    raw.update(overrides)
+    raw["roi_head"] = {**raw.get("roi_head", {}), **FAST_ROI, **(roi or {})}
+    return from_dict(ModelConfig, raw)
+
+
+def tiny_batch(training: bool, boxes=TINY_BOXES, labels=(1, 2), frames: int = 2):
+    fr = [surface_frame(boxes, list(labels)[: len(boxes)], seed=i, ground=400, clutter=50,
+                        point_cloud_range=TINY_RANGE, frame_id=f"{i:06d}") for i in range(frames)]
+    return make_batch(fr, training=training, point_cloud_range=TINY_RANGE)
+
+
+def train_step(model, batch) -> Losses:
+    model.train()
+    losses = model(batch)
+    losses.total.backward()
+    return losses
+
+
+@pytest.mark.parametrize("variant", ["anchor", "free"])
+def test_train_and_eval_both_variants(variant):
+    torch.manual_seed(0)
+    model = build_model(full_config(variant, roi={"score_threshold": 0.0}), CLASSES)
+    assert isinstance(model.roi_head, RoIHead)
+    assert isinstance(model.roi_head.aggregation, SparseAggregation)
+    assert model.roi_head.aggregation.out_features == 256 * 7 ** 3
+    losses = train_step(model, tiny_batch(training=True))
+    assert set(losses.terms()) == STAGE_ONE_TERMS[variant] | ROI_TERMS
+    assert all(bool(torch.isfinite(v)) for v in losses.terms().values())
+    missing = [n for n, p in model.roi_head.named_parameters() if p.grad is None]
+    assert not missing, missing
+
+    model.eval()
+    with torch.no_grad():
+        dets = model(tiny_batch(training=False))
+    assert [d.frame_id for d in dets] == ["000000", "000001"]
+    for d in dets:
+        assert isinstance(d, Detections) and d.names == CLASSES
+        k = len(d)
+        assert 0 < k <= 100 and d.boxes.shape == (k, 7) and d.labels.shape == (k,)
+        assert bool(((d.labels >= 1) & (d.labels <= 3)).all())
+        assert bool((d.scores[1:] <= d.scores[:-1]).all()) and bool((d.scores >= 0).all())
+        for c in d.labels.unique():  # class-aware NMS at 0.01
+            b = d.boxes[d.labels == c]
+            iou = iou_bev(b, b) - torch.eye(b.shape[0])
+            assert float(iou.max()) <= 0.01 + 1e-6
+        assert d.proposals is not None and d.proposals.shape[1] == 7
+        assert d.point_coords is not None and d.point_seg_scores is not None
+
+
+@pytest.mark.parametrize("variant", ["anchor", "free"])
+def test_frame_without_gt_gives_zero_refine_loss_and_backprops(variant):
+    torch.manual_seed(0)
+    model = build_model(full_config(variant), CLASSES)
+    batch = tiny_batch(training=True, boxes=[], labels=(), frames=1)
+    losses = train_step(model, batch)
+    assert float(losses.roi_box.detach()) == 0.0 and float(losses.roi_corner.detach()) == 0.0
+    assert float(losses.roi_score.detach()) > 0.0
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(bool(torch.isfinite(g).all()) for g in grads)
+
+
+def test_zero_proposals_train_and_eval():
+    torch.manual_seed(0)
+    none = {"train": {"pre_max": 9000, "post_max": 512, "iou_threshold": 0.8, "score_threshold": 2.0},
+            "test": {"pre_max": 9000, "post_max": 100, "iou_threshold": 0.7, "score_threshold": 2.0}}
+    model = build_model(full_config("anchor", proposal=none), CLASSES)
+    losses = train_step(model, tiny_batch(training=True))
+    for name in ROI_TERMS:
+        assert float(getattr(losses, name).detach()) == 0.0
+    assert all(bool(torch.isfinite(p.grad).all()) for p in model.parameters() if p.grad is not None)
+    model.eval()
+    with torch.no_grad():
+        dets = model(tiny_batch(training=False))
+    assert all(len(d) == 0 and d.boxes.shape == (0, 7) and d.proposals.shape == (0, 7) for d in dets)
+
+
+def test_nan_input_gives_no_detections():
+    model = build_model(full_config("anchor"), CLASSES).eval()
+    batch = tiny_batch(training=False, frames=1)
+    batch = dataclasses.replace(batch, voxel_features=torch.full_like(batch.voxel_features, float("nan")))
+    with torch.no_grad():
+        assert len(model(batch)[0]) == 0
+
+
+ABLATIONS = {
+    "fixed_size_pooling": dict(roi={"fixed_size_pooling": True}),
+    "fc_7": dict(roi={"aggregation": "fc", "pool_size": [7, 7, 7]}),  # Table 4 row 1
+    "sparse_7_no_down": dict(roi={"pool_size": [7, 7, 7], "downsample": False}),  # Table 4 row 2
+    "pool_6": dict(roi={"pool_size": [6, 6, 6]}),
+    "pool_10": dict(roi={"pool_size": [10, 10, 10]}),
+    "no_part": dict(use_part_supervision=False),
+    "cls_score": dict(roi={"score_type": "cls"}),
+    "stage_one_only": dict(stage_one_only=True),
+}
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_ablation_builds_and_trains_a_step(name):
+    torch.manual_seed(0)
+    kw = dict(ABLATIONS[name])
+    model = build_model(full_config("anchor", roi=kw.pop("roi", None), **kw), CLASSES)
+    batch = tiny_batch(training=True, frames=1)
+    losses = train_step(model, batch)
+    expect = STAGE_ONE_TERMS["anchor"] - ({"part"} if name == "no_part" else set())
+    if name == "stage_one_only":
+        assert model.roi_head is None
+    else:
+        expect |= ROI_TERMS
+    assert set(losses.terms()) == expect
+    assert all(bool(torch.isfinite(v)) for v in losses.terms().values())
+    if name == "fc_7":
+        assert isinstance(model.roi_head.aggregation, FCAggregation)
+        assert model.roi_head.aggregation.out_features == (4 + 16) * 343
+    if name == "sparse_7_no_down":
+        assert model.roi_head.aggregation.out_features == 256 * 343
+    if name == "pool_10":
+        assert model.roi_head.aggregation.out_features == 256 * 125
+    model.eval()
+    with torch.no_grad():
+        assert len(model(tiny_batch(training=False, frames=1))) == 1
+
+
+def _points(coords, seg, part=None, features=None, batch_idx=None) -> PointOutputs:
+    n = coords.shape[0]
+    part = torch.rand(n, 3) if part is None else part
+    features = torch.randn(n, 16) if features is None else features
+    batch_idx = torch.zeros(n, dtype=torch.int64) if batch_idx is None else batch_idx
+    return PointOutputs(batch_idx=batch_idx, coords=coords, features=features,
+                        seg_logits=seg.unsqueeze(1), part_logits=part, seg_scores=seg, part_locs=part)
+
+
+def test_pooling_channels_score_mask_and_canonical_coordinates():
+    torch.manual_seed(0)
+    roi = torch.tensor([[3.0, -1.0, 0.5, 4.0, 2.0, 1.6, 0.7]])
+    local = (torch.rand(300, 3) - 0.5) * torch.tensor([4.4, 2.4, 1.8])  # some outside
+    c, s = math.cos(0.7), math.sin(0.7)
+    xyz = torch.stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c,
+                       local[:, 2]], 1) + roi[0, :3]
+    seg = torch.rand(300)
+    pts = _points(xyz, seg)
+    cfg = RoIHeadConfig(pool_size=(4, 4, 4))
+    batch0 = torch.zeros(1, dtype=torch.int64)
+    pairs = roi_point_pairs(roi, xyz, (4, 4, 4))
+    cell = pairs.cell  # (M, 3)
+    lin = (cell[:, 0] * 4 + cell[:, 1]) * 4 + cell[:, 2]
+
+    def cell_mean(values):  # brute-force per-cell average, (64, C)
+        out = torch.zeros(64, values.shape[1])
+        for k in range(64):
+            sel = pairs.point_index[lin == k]
+            if sel.numel():
+                out[k] = values[sel].mean(0)
+        return out
+
+    pooled = pool_rois(pts, roi, batch0, 1, cfg, use_part=True)
+    masked = pts.part_locs * (seg >= 0.3).unsqueeze(1)
+    expect = cell_mean(torch.cat([masked, seg.unsqueeze(1)], 1))
+    assert torch.allclose(pooled.part.reshape(64, 4), expect, atol=1e-5)
+    assert pooled.occupied.reshape(64).sum() == torch.unique(lin).numel()
+
+    pooled = pool_rois(pts, roi, batch0, 1, cfg, use_part=False)
+    canon = to_canonical(xyz, roi.expand(300, 7))
+    expect = cell_mean(canon)
+    assert torch.allclose(pooled.part.reshape(64, 4)[:, :3], expect, atol=1e-4)
+
+
+def test_pooling_keeps_frames_apart():
+    xyz = torch.tensor([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    pts = _points(xyz, torch.ones(3), batch_idx=torch.tensor([0, 0, 1]))
+    rois = torch.tensor([[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0]] * 2 + [[10.0, 0, 0, 2, 2, 2, 0]])
+    pooled = pool_rois(pts, rois, torch.tensor([0, 1, 1]), 2, RoIHeadConfig(pool_size=(2, 2, 2)),
+                       use_part=True)
+    assert pooled.occupied.reshape(3, -1).sum(1).tolist() == [1, 0, 1]
+    with pytest.raises(ValueError, match="sorted"):
+        pool_rois(pts, rois, torch.tensor([1, 0, 1]), 2, RoIHeadConfig(), use_part=True)
+
+
+def test_fixed_size_pooling_uses_the_class_mean_size():
+    model = build_model(full_config("anchor", roi={"fixed_size_pooling": True}), CLASSES)
+    rois = torch.tensor([[1.0, 2.0, 3.0, 5.0, 2.0, 2.0, 0.4], [4.0, 0, 0, 1, 1, 1, -1.0]])
+    boxes = model.roi_head.pool_boxes(rois, torch.tensor([1, 3]))
+    expect = torch.tensor([[1.0, 2.0, 3.0, 3.9, 1.6, 1.56, 0.4], [4.0, 0, 0, 1.76, 0.6, 1.73, -1.0]])
+    assert torch.allclose(boxes, expect)
+
+
+def test_postprocess_threshold_class_aware_nms_and_cap():
+    box = [0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]
+    boxes = torch.tensor([box, [0.5, 0, 0, 4, 2, 1.5, 0], [0.5, 0, 0, 4, 2, 1.5, 0],
+                          [20.0, 0, 0, 4, 2, 1.5, 0], [40.0, 0, 0, 4, 2, 1.5, 0],
+                          [60.0, 0, 0, 4, 2, 1.5, 0]])
+    scores = torch.tensor([0.9, 0.8, 0.7, 0.05, float("nan"), 0.6])
+    labels = torch.tensor([1, 1, 2, 1, 1, 1])
+    batch_idx = torch.tensor([0, 0, 0, 0, 0, 1])
+    cfg = RoIHeadConfig(score_threshold=0.1)
+    dets = postprocess(boxes, scores, labels, batch_idx, 2, cfg, CLASSES, ["a", "b"])
+    # box 1 suppressed by box 0 (same class), box 2 survives (other class), 3 below threshold, 4 NaN
+    assert dets[0].scores.tolist() == pytest.approx([0.9, 0.7]) and dets[0].labels.tolist() == [1, 2]
+    assert len(dets[1]) == 1 and dets[1].frame_id == "b"
+    capped = postprocess(boxes, scores, labels, batch_idx, 2, RoIHeadConfig(max_detections=1), CLASSES)
+    assert [len(d) for d in capped] == [1, 1]

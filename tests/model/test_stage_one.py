@@ -1,0 +1,122 @@
+"""PartA2 stage I, both variants: output shapes, loss terms, edge cases (no GT, NaN input)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from model_testkit import CLASSES, TINY_RANGE, car, make_batch, model_config, person, surface_frame
+
+from parta2.model.parta2 import PartA2
+from parta2.structures import Detections, Losses
+
+TINY_BOXES = [car(5.0, 1.5, 0.3), person(9.0, -2.0, 1.0)]
+
+
+def tiny_batch(training: bool, boxes=TINY_BOXES, labels=(1, 2), frames: int = 2):
+    fr = [surface_frame(boxes, list(labels)[: len(boxes)], seed=i, ground=400, clutter=50,
+                        point_cloud_range=TINY_RANGE, frame_id=f"{i:06d}") for i in range(frames)]
+    return make_batch(fr, training=training, point_cloud_range=TINY_RANGE)
+
+
+STAGE_ONE_TERMS = {"anchor": {"seg", "part", "rpn_cls", "rpn_box", "rpn_dir"},
+                   "free": {"seg", "part", "point_box"}}
+
+
+@pytest.mark.parametrize("variant", ["anchor", "free"])
+def test_shapes_and_losses(variant):
+    torch.manual_seed(0)
+    model = PartA2(model_config(variant), CLASSES)
+    batch = tiny_batch(training=True)
+    model.train()
+    losses = model(batch)
+    assert isinstance(losses, Losses)
+    assert set(losses.terms()) == STAGE_ONE_TERMS[variant]
+    assert all(bool(torch.isfinite(v)) for v in losses.terms().values())
+    losses.total.backward()
+    assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
+
+    s1 = model.forward_stage_one(batch, need_proposals=True)  # training mode: train NMS settings
+    v = batch.voxel_coords.shape[0]
+    c = 16 if variant == "anchor" else 128
+    pts = s1.points
+    assert pts.features.shape == (v, c)
+    assert pts.coords.shape == (v, 3) and torch.equal(pts.coords, batch.voxel_centers)
+    assert pts.seg_logits.shape == (v, 1 if variant == "anchor" else 3)
+    assert pts.part_logits.shape == (v, 3) and pts.part_locs.shape == (v, 3)
+    assert pts.seg_scores.shape == (v,)
+    n_cand = 16 * 16 * 6 * 2 if variant == "anchor" else v  # BEV 16x16, 3 classes x 2 rotations
+    assert s1.boxes.shape == (n_cand, 7) and s1.scores.shape == (n_cand,)
+    assert s1.proposals.rois.shape == (2, 512, 7)
+    assert not s1.proposals.rois.requires_grad
+
+    model.eval()
+    with torch.no_grad():
+        dets = model(tiny_batch(training=False))
+    assert len(dets) == 2 and all(isinstance(d, Detections) for d in dets)
+    for d in dets:
+        k = len(d)
+        assert d.boxes.shape == (k, 7) and d.scores.shape == (k,) and d.labels.shape == (k,)
+        assert d.proposals.shape[1] == 7 and d.proposals.shape[0] <= 100
+        assert d.point_coords.shape[1] == 3 and d.point_part_locs.shape[1] == 3
+    assert [d.frame_id for d in dets] == ["000000", "000001"]
+
+
+@pytest.mark.parametrize("variant", ["anchor", "free"])
+def test_frame_without_gt_gives_zero_box_loss_and_backprops(variant):
+    torch.manual_seed(0)
+    model = PartA2(model_config(variant), CLASSES).train()
+    batch = tiny_batch(training=True, boxes=[], labels=(), frames=1)
+    assert int((batch.gt_labels > 0).sum()) == 0
+    losses = model(batch)
+    box_terms = ["rpn_box", "rpn_dir"] if variant == "anchor" else ["point_box"]
+    for name in box_terms + ["part"]:
+        assert float(getattr(losses, name).detach()) == 0.0, name
+    assert float(losses.seg.detach()) > 0
+    losses.total.backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(bool(torch.isfinite(g).all()) for g in grads)
+
+
+@pytest.mark.parametrize("variant", ["anchor", "free"])
+def test_nan_input_gives_no_detections(variant):
+    model = PartA2(model_config(variant), CLASSES).eval()
+    batch = tiny_batch(training=False, frames=1)
+    batch = dataclasses.replace(batch, voxel_features=torch.full_like(batch.voxel_features, float("nan")))
+    with torch.no_grad():
+        dets = model(batch)
+    assert len(dets[0]) == 0 and dets[0].proposals.shape == (0, 7)
+
+
+def test_without_part_supervision_has_no_part_branch():
+    model = PartA2(model_config("anchor", use_part_supervision=False), CLASSES).train()
+    losses = model(tiny_batch(training=True, frames=1))
+    assert losses.part is None and losses.seg is not None
+    s1 = model.forward_stage_one(tiny_batch(training=True, frames=1))
+    assert s1.points.part_logits.shape[1] == 0
+
+
+def test_point_features_follow_the_input_voxel_order():
+    torch.manual_seed(0)
+    model = PartA2(model_config("free"), CLASSES).eval()
+    batch = tiny_batch(training=False, frames=1)
+    perm = torch.randperm(batch.voxel_coords.shape[0])
+    shuffled = dataclasses.replace(batch, voxel_features=batch.voxel_features[perm],
+                                   voxel_coords=batch.voxel_coords[perm], voxel_centers=batch.voxel_centers[perm],
+                                   voxel_num_points=batch.voxel_num_points[perm])
+    with torch.no_grad():
+        a = model.backbone(batch.voxel_features, batch.voxel_coords, batch.spatial_shape, 1).point_features
+        b = model.backbone(shuffled.voxel_features, shuffled.voxel_coords, batch.spatial_shape, 1).point_features
+    assert torch.allclose(a[perm], b, atol=1e-4)
+
+
+def test_bev_height_mismatch_is_a_clear_error():
+    model = PartA2(model_config("anchor"), CLASSES).eval()
+    batch = tiny_batch(training=False, frames=1)
+    keep = batch.voxel_coords[:, 1] < 20  # a 20-voxel z grid: BEV height 1, not 2
+    batch = dataclasses.replace(batch, spatial_shape=(20, *batch.spatial_shape[1:]),
+                                voxel_coords=batch.voxel_coords[keep], voxel_features=batch.voxel_features[keep],
+                                voxel_centers=batch.voxel_centers[keep], voxel_num_points=batch.voxel_num_points[keep])
+    with pytest.raises(ValueError, match="BEV map has height"):
+        model(batch)
