@@ -151,7 +151,9 @@ class PartA2(nn.Module):
         if need_proposals:
             proposals = self.proposal_layer(boxes, scores, labels, cand_idx, batch.batch_size)
         else:
-            boxes = scores = labels = cand_idx = batch_idx.new_zeros(0)
+            boxes = batch.voxel_centers.new_zeros(0, 7)
+            scores = batch.voxel_centers.new_zeros(0)
+            labels = cand_idx = batch_idx.new_zeros(0)
         return StageOneOutput(points=points, boxes=boxes, scores=scores, labels=labels,
                               batch_idx=cand_idx, proposals=proposals, losses=losses,
                               point_targets=targets)

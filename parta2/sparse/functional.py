@@ -60,19 +60,19 @@ def _chunked_tn(a: torch.Tensor, b: torch.Tensor, chunk: int) -> torch.Tensor:
     return torch.bmm(a.view(nc, chunk, -1).transpose(1, 2), b.view(nc, chunk, -1))
 
 
-def _pad_rows(a: torch.Tensor, rows: int) -> torch.Tensor:
-    if a.shape[0] == rows:
-        return a
-    return torch.cat([a, a.new_zeros(rows - a.shape[0], *a.shape[1:])])
-
-
 def tn_mm_det(a: torch.Tensor, b: torch.Tensor, chunk: int = 256) -> torch.Tensor:
-    """``a^T b`` (P, Q) for ``a`` (R, P), ``b`` (R, Q), bitwise independent of thread count."""
-    rows = max(1, -(-a.shape[0] // chunk)) * chunk
-    part = _chunked_tn(_pad_rows(a, rows), _pad_rows(b, rows), chunk)  # (nc, P, Q)
-    acc = part.new_zeros(1, part.shape[1] * part.shape[2])
-    zeros = torch.zeros(part.shape[0], dtype=torch.int64, device=a.device)
-    return acc.index_add_(0, zeros, part.view(part.shape[0], -1)).view(part.shape[1:])
+    """``a^T b`` (P, Q) for ``a`` (R, P), ``b`` (R, Q), bitwise independent of thread count:
+    partial products over consecutive ``chunk``-row blocks, summed in block order."""
+    rows, p, q = a.shape[0], a.shape[1], b.shape[1]
+    full = rows // chunk * chunk
+    parts = []
+    if full:
+        parts.append(_chunked_tn(a[:full], b[:full], chunk).view(-1, p * q))  # (nc, P*Q)
+    if rows > full or not full:
+        parts.append((a[full:].t() @ b[full:]).view(1, p * q))  # remainder < chunk rows
+    part = torch.cat(parts) if len(parts) > 1 else parts[0]
+    order = torch.zeros(part.shape[0], dtype=torch.int64, device=a.device)
+    return part.new_zeros(1, p * q).index_add_(0, order, part).view(p, q)
 
 
 def _weight_slices(weight: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -103,15 +103,15 @@ class _SparseConvFunction(torch.autograd.Function):
         if bias is not None:
             out += bias.to(dtype)
         if rb.num_pairs:
-            x_pad = _pad_rows(x, x.shape[0] + 1)  # row N: zero, read by padding pairs
             max_rows = _group_rows(rb, max(cin, cout))
             scatter = rb.scatter_matrices(max_rows, "out", dtype)
+            rows_in = rb.gather_rows("in")
             for (start, stop, segs), s_out in zip(rb.groups(max_rows), scatter):
-                xg = x_pad.index_select(0, rb.in_rows[start:stop])  # (rows, Cin)
+                xg = x.index_select(0, rows_in[start:stop])  # (rows, Cin)
                 yg = x.new_empty(stop - start, cout)
                 for k, a, b in segs:
                     _mm(xg[a:b], w[k], yg[a:b])
-                out.addmm_(s_out, yg)  # out[out_rows] += yg
+                out.addmm_(s_out, yg)  # out[out_rows] += yg, padding pairs left out
         ctx.rulebook = rb
         ctx.has_bias = bias is not None
         ctx.save_for_backward(features, weight)
@@ -141,19 +141,20 @@ class _SparseConvFunction(torch.autograd.Function):
             if rb.identity_offset is not None and x.shape[0]:
                 dw[rb.identity_offset] += tn_mm_det(x, g, rb.chunk).view(-1)
         if rb.num_pairs and (need_x or need_w):
-            g_pad = _pad_rows(g, g.shape[0] + 1)
-            x_pad = _pad_rows(x, x.shape[0] + 1) if need_w else None
             max_rows = _group_rows(rb, max(cin, cout))
             scatter = rb.scatter_matrices(max_rows, "in", dtype) if need_x else None
+            pads = rb.padding_positions(max_rows) if need_w else None
+            rows_in, rows_out = rb.gather_rows("in"), rb.gather_rows("out")
             for i, (start, stop, segs) in enumerate(rb.groups(max_rows)):
-                gg = g_pad.index_select(0, rb.out_rows[start:stop])  # (rows, Cout)
+                gg = g.index_select(0, rows_out[start:stop])  # (rows, Cout)
                 if need_x:
                     dxg = x.new_empty(stop - start, cin)
                     for k, a, b in segs:
                         _mm(gg[a:b], wt[k], dxg[a:b])
                     dx.addmm_(scatter[i], dxg)  # dx[in_rows] += dxg
                 if need_w:
-                    xg = x_pad.index_select(0, rb.in_rows[start:stop])
+                    gg.index_fill_(0, pads[i], 0)  # padding pairs add nothing
+                    xg = x.index_select(0, rows_in[start:stop])
                     part = _chunked_tn(xg, gg, rb.chunk)  # (nc, Cin, Cout)
                     c0, c1 = start // rb.chunk, stop // rb.chunk
                     dw.index_add_(0, rb.chunk_offsets[c0:c1], part.view(c1 - c0, -1))

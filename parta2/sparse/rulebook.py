@@ -20,14 +20,17 @@ Kernel offset ``k = (iz * ky + iy) * kx + ix`` is the weight slice
   ``(b, z, y, x)``) of all such ``o`` -- exactly the dense receptive field of the
   active inputs.
 
-Pairs are grouped by offset and every group is padded with sentinel rows
-(``num_in`` / ``num_out``: a zero row appended by the kernels) to a multiple of
-``chunk`` rows, so that weight gradients reduce over fixed-size chunks in a
-fixed order (thread-count independent; see :mod:`parta2.sparse.functional`).
+Pairs are grouped by offset and every group is padded with sentinel pairs
+(rows ``num_in`` / ``num_out``) to a multiple of ``chunk`` rows, so that weight
+gradients reduce over fixed-size chunks in a fixed order (thread-count
+independent; see :mod:`parta2.sparse.functional`). The kernels gather padding
+pairs from row 0, leave them out of every scatter and zero them before the
+weight-gradient reduction.
 """
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -123,6 +126,27 @@ class Rulebook:
         self._groups[max_rows] = out
         return out
 
+    def gather_rows(self, side: str) -> torch.Tensor:
+        """(P,) rows to gather for each pair (``side`` "in" or "out"): padding pairs read row 0."""
+        cached = self._tables.get(("gather", side))
+        if cached is None:
+            rows, n = (self.in_rows, self.num_in) if side == "in" else (self.out_rows,
+                                                                        self.num_out)
+            cached = torch.where(rows == n, torch.zeros_like(rows), rows)
+            self._tables[("gather", side)] = cached
+        return cached
+
+    def padding_positions(self, max_rows: int) -> list[torch.Tensor]:
+        """Per row group of :meth:`groups`: positions (relative to the group) of padding pairs."""
+        key = ("pad", max_rows)
+        cached = self._tables.get(key)
+        if cached is None:
+            pad = self.in_rows == self.num_in
+            cached = [pad[start:stop].nonzero().squeeze(1)
+                      for start, stop, _ in self.groups(max_rows)]
+            self._tables[key] = cached
+        return cached
+
     def scatter_matrices(self, max_rows: int, side: str, dtype: torch.dtype) -> list:
         """Per row group of :meth:`groups`: a sparse CSR (targets, group rows) 0/1 matrix that
         sums the group's pair rows into their output rows (``side="out"``, M targets) or input
@@ -181,33 +205,32 @@ def _choose_chunk(counts: list[int]) -> int:
     return chunk
 
 
-def _assemble(seg: torch.Tensor, rows_in: torch.Tensor, rows_out: torch.Tensor,
+def _assemble(counts: list[int], rows_in: torch.Tensor, rows_out: torch.Tensor,
               seg_offsets: list[int], num_in: int, num_out: int,
               kernel_size: tuple[int, int, int], identity_offset: int | None) -> Rulebook:
-    """Pack pairs (sorted by segment id ``seg``) into chunk-padded offset groups."""
+    """Pack pairs (consecutive runs of ``counts[s]`` pairs per segment ``s``, whose kernel offset
+    is ``seg_offsets[s]``) into chunk-padded offset groups."""
     device = rows_in.device
-    num_seg = len(seg_offsets)
-    counts_t = torch.bincount(seg, minlength=num_seg)
-    counts = counts_t.tolist()
     chunk = _choose_chunk(counts)
-    padded = [(c + chunk - 1) // chunk * chunk for c in counts]
-    segments, chunk_off, pstarts = [], [], []
-    pos = 0
-    for s_id, (c, p) in enumerate(zip(counts, padded)):
-        pstarts.append(pos)
-        if c:
-            segments.append((seg_offsets[s_id], pos, pos + p))
-            chunk_off += [seg_offsets[s_id]] * (p // chunk)
+    segments, chunk_off = [], []
+    parts_in, parts_out = [], []
+    pos = src = 0
+    for c, off in zip(counts, seg_offsets):
+        if not c:
+            continue
+        p = (c + chunk - 1) // chunk * chunk
+        segments.append((off, pos, pos + p))
+        chunk_off += [off] * (p // chunk)
+        parts_in.append(rows_in[src:src + c])
+        parts_out.append(rows_out[src:src + c])
+        if p > c:
+            parts_in.append(torch.full((p - c,), num_in, dtype=torch.int64, device=device))
+            parts_out.append(torch.full((p - c,), num_out, dtype=torch.int64, device=device))
         pos += p
-    total = pos
-    cstart = torch.cumsum(counts_t, 0) - counts_t  # (S,) first pair of each segment
-    pstart = torch.tensor(pstarts, dtype=torch.int64, device=device)
-    rank = torch.arange(seg.numel(), device=device) - cstart[seg]
-    dest = pstart[seg] + rank
-    in_rows = torch.full((total,), num_in, dtype=torch.int64, device=device)
-    out_rows = torch.full((total,), num_out, dtype=torch.int64, device=device)
-    in_rows[dest] = rows_in
-    out_rows[dest] = rows_out
+        src += c
+    empty = torch.zeros(0, dtype=torch.int64, device=device)
+    in_rows = torch.cat(parts_in) if parts_in else empty
+    out_rows = torch.cat(parts_out) if parts_out else empty
     return Rulebook(in_rows, out_rows, segments, chunk,
                     torch.tensor(chunk_off, dtype=torch.int64, device=device),
                     num_in, num_out, kernel_size, identity_offset)
@@ -277,31 +300,64 @@ def subm_rulebook(x: SparseTensor, kernel_size: tuple[int, int, int]) -> Ruleboo
         dtype=torch.int64, device=device)
     query = keys[None, :] + row_delta[:, None]  # (R, N): key of the first x neighbour
     pos = torch.searchsorted(sorted_keys, query)
-    found = torch.full((len(rows), kx, n), -1, dtype=torch.int64, device=device)
-    taken = torch.zeros_like(pos)
     widths = torch.tensor([w for _, _, w in rows], device=device)
-    flat_sorted = sorted_keys
+    cands, hits = [], []
+    taken = torch.zeros_like(pos)
     for j in range(kx):
         cand = (pos + taken).clamp_(max=n - 1)
-        hit = flat_sorted.index_select(0, cand.view(-1)).view_as(cand) == query + j
+        hit = sorted_keys.index_select(0, cand.view(-1)).view_as(cand) == query + j
         hit &= (widths > j)[:, None]
-        found[:, j] = torch.where(hit, order.index_select(0, cand.view(-1)).view_as(cand), -1)
         taken += hit
+        if not odd and j == half[2]:
+            hit = hit.clone()
+            hit[rows.index((half[0], half[1], kx))] = False  # the centre: every site itself
+        cands.append(cand)
+        hits.append(hit)
+    hit = torch.stack(hits, 1).view(len(rows) * kx, n)  # (R * kx, N), row = searched offset
+    cand = torch.stack(cands, 1).view(-1)
+    counts = hit.sum(1).tolist()
+    nz = hit.view(-1).nonzero().squeeze(1)  # sorted by (searched offset, output row)
+    out_row = nz % n
+    in_row = order.index_select(0, cand.index_select(0, nz))
     offsets = [(iz * ky + iy) * kx + j for iz, iy, _ in rows for j in range(kx)]
-    found = found.view(len(rows) * kx, n)
-    if not odd:
-        # The centre offset was searched too (every site finds itself): drop it.
-        found[offsets.index(centre)] = -1
-    nz = (found >= 0).nonzero()  # (P, 2): (searched offset, output row), sorted
-    seg, out_row = nz[:, 0], nz[:, 1]
-    in_row = found.view(-1).index_select(0, seg * n + out_row)
-    seg_offsets = list(offsets)
     if odd:
         # Offset k pairs (j -> i) are offset K-1-k pairs (i -> j).
-        seg = torch.cat([seg, seg + len(offsets)])
         in_row, out_row = torch.cat([in_row, out_row]), torch.cat([out_row, in_row])
-        seg_offsets += [k_vol - 1 - k for k in offsets]
-    return _assemble(seg, in_row, out_row, seg_offsets, n, n, kernel_size, centre)
+        counts = counts + counts
+        offsets = offsets + [k_vol - 1 - k for k in offsets]
+    return _assemble(counts, in_row, out_row, offsets, n, n, kernel_size, centre)
+
+
+@functools.lru_cache(maxsize=32)
+def _offset_table(kernel_size: tuple[int, int, int], device: torch.device) -> torch.Tensor:
+    """(K, 2**(kz+ky+kx)) bool: offset k is valid for the per-axis validity bit code."""
+    kz, ky, kx = kernel_size
+    codes = torch.arange(1 << (kz + ky + kx), device=device)
+    bz = (codes[:, None] >> (ky + kx + torch.arange(kz, device=device))) & 1
+    by = (codes[:, None] >> (kx + torch.arange(ky, device=device))) & 1
+    bx = (codes[:, None] >> torch.arange(kx, device=device)) & 1
+    table = bz[:, :, None, None] & by[:, None, :, None] & bx[:, None, None, :]
+    return table.reshape(codes.numel(), -1).t().contiguous().bool()
+
+
+def _valid_pairs(valids: list[torch.Tensor], kernel_size: tuple[int, int, int]) -> torch.Tensor:
+    """(P, 2) (offset, input row) of every valid pair, sorted, from per-axis (N, k_d) masks."""
+    n = valids[0].shape[0]
+    if sum(kernel_size) <= 15:
+        # One gather from a table indexed by the per-axis validity bits (much faster than
+        # broadcasting (N, kz, ky, kx) masks).
+        code = None
+        shift = 0
+        for v, k in zip(reversed(valids), reversed(kernel_size)):
+            bits = (v.long() << torch.arange(k, device=v.device)).sum(1) << shift
+            code = bits if code is None else code | bits
+            shift += k
+        valid_t = _offset_table(tuple(kernel_size), v.device).index_select(1, code)  # (K, N)
+    else:
+        valid = valids[0][:, :, None, None] & valids[1][:, None, :, None] \
+            & valids[2][:, None, None, :]
+        valid_t = valid.view(n, -1).t()
+    return valid_t.nonzero()
 
 
 def conv_output_shape(spatial_shape, kernel_size, stride, padding) -> tuple[int, int, int]:
@@ -327,18 +383,23 @@ def conv_rulebook(x: SparseTensor, kernel_size, stride, padding):
     outs, valids = [], []
     for d in range(3):
         t = c[:, d, None] + padding[d] - torch.arange(kernel_size[d], device=device)[None]
-        o = torch.div(t, stride[d], rounding_mode="floor")  # (N, k_d)
-        valids.append((t >= 0) & (t - o * stride[d] == 0) & (o < out_shape[d]))
+        if stride[d] == 1:
+            o, ok = t, t >= 0
+        else:
+            o = torch.div(t, stride[d], rounding_mode="floor")  # (N, k_d)
+            ok = (t >= 0) & (t - o * stride[d] == 0)
+        valids.append(ok & (o < out_shape[d]))
         outs.append(o)
     oz, oy, ox = out_shape
     kz, ky, kx = kernel_size
-    key = ((b[:, None] * oz + outs[0]) * (oy * ox))[:, :, None, None] \
-        + (outs[1] * ox)[:, None, :, None] + outs[2][:, None, None, :]
-    valid = valids[0][:, :, None, None] & valids[1][:, None, :, None] & valids[2][:, None, None, :]
-    key, valid = key.reshape(n, k_vol), valid.reshape(n, k_vol)
-    nz = valid.t().nonzero()  # (P, 2): (offset, input row), sorted
+    nz = _valid_pairs(valids, kernel_size)  # (P, 2): (offset, input row), sorted
     seg, in_row = nz[:, 0], nz[:, 1]
-    pair_key = key.view(-1).index_select(0, in_row * k_vol + seg)
+    # output key of each pair from the per-axis output coordinates of its input and offset
+    iz, iy, ix = seg // (ky * kx), (seg // kx) % ky, seg % kx
+    pz = outs[0].view(-1).index_select(0, in_row * kz + iz)
+    py = outs[1].view(-1).index_select(0, in_row * ky + iy)
+    px = outs[2].view(-1).index_select(0, in_row * kx + ix)
+    pair_key = ((b.index_select(0, in_row) * oz + pz) * oy + py) * ox + px
     out_keys, out_row = torch.unique(pair_key, sorted=True, return_inverse=True)
     plane = oy * ox
     batch = torch.div(out_keys, oz * plane, rounding_mode="floor")
@@ -347,6 +408,7 @@ def conv_rulebook(x: SparseTensor, kernel_size, stride, padding):
     rem = rem - z * plane
     y = torch.div(rem, ox, rounding_mode="floor")
     out_indices = torch.stack([batch, z, y, rem - y * ox], 1).to(x.indices.dtype)
-    rb = _assemble(seg, in_row, out_row, list(range(k_vol)), n, out_keys.numel(),
+    counts = torch.bincount(seg, minlength=k_vol).tolist()
+    rb = _assemble(counts, in_row, out_row, list(range(k_vol)), n, out_keys.numel(),
                    kernel_size, None)
     return rb, out_indices, out_shape

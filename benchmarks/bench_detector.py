@@ -1,0 +1,208 @@
+"""Benchmark of the whole detector (stage I + stage II) at KITTI scale.
+
+``configs/parta2_anchor_kitti.yaml`` (3 classes, grid 1408 x 1600 x 40, 40 000 test
+voxels, 100 test RoIs, 128 training RoIs per frame, RoI-aware pooling 14^3), with
+randomly initialised weights (the work per frame does not depend on them, except for
+how many RoIs survive the proposal NMS: 100 is the cap, reached here). Data: frames
+of the synthetic 64-beam LiDAR world (``parta2.data.synthetic``) written as a KITTI
+dataset in a temporary folder and read back by ``KittiDataset`` (FOV crop, range crop,
+voxelisation), so "end to end" is points file -> detections.
+
+Figures (medians over the timed frames / steps, after one warm-up):
+
+* ``infer_ms_per_frame[_tN]``: one frame, eval mode, no grad: read + crop +
+  voxelise + model -> detections, with N torch threads.
+* ``infer_ms_<module>``: the share of each module (forward hooks; ``pool`` is the
+  RoI-aware pooling, ``aggregation`` the sparse convs, ``fc`` the shared FC and both
+  branches, ``postprocess`` the final NMS).
+* ``peak_rss_mb``: peak resident memory of the process (inference and training).
+* ``train_s_per_step_b2`` / ``train_s_per_frame``: one Adam step (forward, backward,
+  step) at batch 2, augmentation on, GT sampling off (no database).
+
+Targets (issue 8) on the 2-core CPU: inference <= 800 ms/frame, peak RSS <= 3 GB,
+training <= 4 s/frame. The machine is shared: figures taken while others run are
+noisy (and torch with 2 threads on 2 busy cores can be slower than with 1).
+
+Usage: ``python benchmarks/bench_detector.py [--frames 3] [--steps 3] [--threads 1 2]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import statistics
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+from parta2.data.kitti.dataset import KittiDataset
+from parta2.data.pipeline import collate
+from parta2.data.synthetic import generate_dataset
+from parta2.engine.config import load_config
+from parta2.model import roi_head as roi_head_mod
+from parta2.model.parta2 import build_model
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "parta2_anchor_kitti.yaml"
+TARGET_INFER_MS = 800.0
+TARGET_RSS_MB = 3072.0
+TARGET_TRAIN_S_PER_FRAME = 4.0
+
+
+class ModuleTimer:
+    """Wall time of named sub-modules' forwards (hooks) and of wrapped functions."""
+
+    def __init__(self):
+        self.total = defaultdict(float)
+        self._start: dict[str, float] = {}
+        self._handles = []
+
+    def hook(self, name: str, module: torch.nn.Module | None) -> None:
+        if module is None:
+            return
+
+        def pre(_m, _i):
+            self._start[name] = time.perf_counter()
+
+        def post(_m, _i, _o):
+            self.total[name] += time.perf_counter() - self._start.pop(name)
+
+        self._handles += [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
+
+    def wrap(self, name: str, fn):
+        def timed(*args, **kwargs):
+            t = time.perf_counter()
+            out = fn(*args, **kwargs)
+            self.total[name] += time.perf_counter() - t
+            return out
+
+        return timed
+
+    def reset(self) -> None:
+        self.total.clear()
+
+
+def instrument(model) -> ModuleTimer:
+    timer = ModuleTimer()
+    for name in ("backbone", "point_head", "bev", "rpn", "anchor_head", "free_head",
+                 "proposal_layer", "roi_head"):
+        timer.hook(name, getattr(model, name, None))
+    if model.roi_head is not None:
+        timer.hook("aggregation", model.roi_head.aggregation)
+        for name in ("shared_fc", "score_fc", "box_fc", "score_out", "box_out"):
+            timer.hook(f"fc.{name}", getattr(model.roi_head, name))
+        roi_head_mod.pool_rois = timer.wrap("pool", roi_head_mod.pool_rois)
+        roi_head_mod.postprocess = timer.wrap("postprocess", roi_head_mod.postprocess)
+    return timer
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
+
+
+def bench_inference(model, dataset, cfg, frames: int, timer: ModuleTimer) -> dict:
+    model.eval()
+    totals, parts, dets, rois, voxels = [], defaultdict(list), [], [], []
+    for i in range(frames + 1):  # the first one warms up
+        timer.reset()
+        t0 = time.perf_counter()
+        frame = dataset[i % len(dataset)]
+        t1 = time.perf_counter()
+        batch = collate([frame], cfg.data, training=False)
+        t2 = time.perf_counter()
+        with torch.no_grad():
+            out = model(batch)
+        t3 = time.perf_counter()
+        if i == 0:
+            continue
+        totals.append(t3 - t0)
+        parts["read_crop"].append(t1 - t0)
+        parts["voxelize_collate"].append(t2 - t1)
+        parts["model"].append(t3 - t2)
+        for k, v in timer.total.items():
+            parts[k].append(v)
+        dets.append(len(out[0]))
+        rois.append(int(out[0].proposals.shape[0]))
+        voxels.append(int(batch.voxel_coords.shape[0]))
+    fc = [sum(v) for v in zip(*[parts.pop(k) for k in list(parts) if k.startswith("fc.")])]
+    parts["fc"] = fc
+    res = {"infer_ms_per_frame": 1000 * statistics.median(totals)}
+    for k, v in parts.items():
+        res[f"infer_ms_{k}"] = 1000 * statistics.median(v)
+    res.update(voxels=statistics.median(voxels), rois=statistics.median(rois),
+               detections=statistics.median(dets))
+    return res
+
+
+def bench_training(model, dataset, cfg, steps: int) -> dict:
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    times = []
+    for s in range(steps + 1):
+        frames = [dataset[(2 * s) % len(dataset)], dataset[(2 * s + 1) % len(dataset)]]
+        batch = collate(frames, cfg.data, training=True, generator=torch.Generator().manual_seed(s))
+        t = time.perf_counter()
+        losses = model(batch)
+        opt.zero_grad(set_to_none=True)
+        losses.total.backward()
+        opt.step()
+        if s:
+            times.append(time.perf_counter() - t)
+    step = statistics.median(times)
+    return {"train_s_per_step_b2": step, "train_s_per_frame": step / 2}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=3, help="timed inference frames")
+    ap.add_argument("--steps", type=int, default=2, help="timed training steps")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    args = ap.parse_args(argv or [])
+    cfg = load_config(CONFIG)
+    cfg.data.sampler.enabled = False
+    torch.manual_seed(0)
+    model = build_model(cfg.model, cfg.data.classes)
+    timer = instrument(model)
+    n_params = sum(p.numel() for p in model.parameters())
+    n_stage2 = sum(p.numel() for p in model.roi_head.parameters())
+    result: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "synth"
+        generate_dataset(root, frames=max(args.frames, 4) + 1, seed=0, val_fraction=0.0,
+                         progress=False)
+        eval_ds = KittiDataset(root, "train", cfg=cfg.data, training=False)
+        train_ds = KittiDataset(root, "train", cfg=cfg.data, training=True)
+        threads_before = torch.get_num_threads()
+        for n in args.threads:
+            torch.set_num_threads(n)
+            r = bench_inference(model, eval_ds, cfg, args.frames, timer)
+            print(f"inference, {n} thread(s): " + ", ".join(
+                f"{k}={v:.0f}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()))
+            result[f"infer_ms_per_frame_t{n}"] = r["infer_ms_per_frame"]
+            if n == min(args.threads, key=lambda t: result[f"infer_ms_per_frame_t{t}"]):
+                result.update({k: v for k, v in r.items() if k != "infer_ms_per_frame"})
+        best = min(args.threads, key=lambda t: result[f"infer_ms_per_frame_t{t}"])
+        result["infer_ms_per_frame"] = result[f"infer_ms_per_frame_t{best}"]
+        result["infer_threads"] = best
+        result["peak_rss_mb_inference"] = peak_rss_mb()
+        torch.set_num_threads(best)
+        result.update(bench_training(model, train_ds, cfg, args.steps))
+        result["train_threads"] = best
+        torch.set_num_threads(threads_before)
+    result["peak_rss_mb"] = peak_rss_mb()
+    result["params_total_M"] = n_params / 1e6
+    result["params_stage2_M"] = n_stage2 / 1e6
+    result["meets_infer_target"] = result["infer_ms_per_frame"] <= TARGET_INFER_MS
+    result["meets_rss_target"] = result["peak_rss_mb"] <= TARGET_RSS_MB
+    result["meets_train_target"] = result["train_s_per_frame"] <= TARGET_TRAIN_S_PER_FRAME
+    for k, v in result.items():
+        print(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")
+    return result
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(sys.argv[1:])
