@@ -129,6 +129,15 @@ class _Stopwatch:
             h.remove()
 
 
+def _per_module(watch: _Stopwatch) -> dict[str, float]:
+    """Median per-call time of each watched module (the warm-up call dropped; unused ones left out)."""
+    return {k: statistics.median(v[1:]) if len(v) > 1 else v[0] for k, v in watch.t.items() if v}
+
+
+def _log(msg: str) -> None:
+    print(f"[bench_model] {msg}", file=sys.stderr, flush=True)
+
+
 def _decode_time(model: PartA2, batch: Batch, runs: int) -> float:
     """Median time of the head's box decoding alone (part of the head figure)."""
     with torch.no_grad():
@@ -164,7 +173,7 @@ def bench_variant(variant: str, frame: Frame, data_cfg: DataConfig, runs: int) -
 
     watch.reset()
     total = _median(fwd, runs)
-    per_module = {k: statistics.median(v[1:]) if len(v) > 1 else v[0] for k, v in watch.t.items()}
+    per_module = _per_module(watch)
     per_module["head_decode"] = _decode_time(model, eval_batch, runs)
     dets = fwd()
 
@@ -179,7 +188,7 @@ def bench_variant(variant: str, frame: Frame, data_cfg: DataConfig, runs: int) -
 
     watch.reset()
     train_total = _median(step, runs)
-    train_fwd = {k: statistics.median(v[1:]) if len(v) > 1 else v[0] for k, v in watch.t.items()}
+    train_fwd = _per_module(watch)
     watch.remove()
 
     def fwd_train():
@@ -283,8 +292,11 @@ def main(argv: list[str] | None = None) -> dict:
     result["params"] = param_counts()
     frame, data_cfg = kitti_frames()
     for v in (["anchor", "free"] if args.variant == "both" else [args.variant]):
+        _log(f"{v} ...")
         result[v] = bench_variant(v, frame, data_cfg, args.runs)
+        _log(f"{v}: {result[v]}")
     if not args.skip_rpn_variants:
+        _log("rpn variants ...")
         result["rpn_variants"] = bench_rpn_variants(args.runs)
     result["load_after"] = os.getloadavg()[0]
     text = json.dumps(result, indent=2)

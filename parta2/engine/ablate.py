@@ -46,10 +46,12 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from parta2.config import apply_overrides, load_yaml
 from parta2.errors import ConfigError, Parta2Error
@@ -237,6 +239,11 @@ def setting_config(setting: Setting, base_config: str | Path | None = None,
 # --------------------------------------------------------------------------- running
 
 
+def _plain(data: Any) -> Any:
+    """JSON-normal form of plain config data (tuples -> lists) for comparisons."""
+    return json.loads(json.dumps(data))
+
+
 def _train_frames(data_root: Path) -> int:
     from parta2.data.kitti.dataset import split_dir_and_ids
 
@@ -262,13 +269,13 @@ def run_setting(setting: Setting, cfg, data_root: Path, run_dir: Path, budget: i
 
     comps = components or default_components()
     record_path = run_dir / "ablation_record.json"
-    cfg_dict = config_to_dict(cfg)
+    cfg_dict = _plain(config_to_dict(cfg))
     if record_path.is_file():
         old = json.loads(record_path.read_text())
         if old.get("config") == cfg_dict and old.get("budget") == budget:
             return old
     saved = run_dir / "config.yaml"
-    if saved.is_file() and load_yaml(saved) != json.loads(json.dumps(cfg_dict)):
+    if saved.is_file() and _plain(load_yaml(saved)) != cfg_dict:
         raise Parta2Error(f"{run_dir} holds a run of another config; remove it or choose "
                           "another --out")
     t0 = time.perf_counter()
@@ -331,8 +338,33 @@ def run_ablation(data_root: str | Path, out_dir: str | Path, *, budget: int = 60
             print(f"[{i}/{len(chosen)}] {s.name}: Car 3D AP R40 moderate "
                   f"{_f(ap)}, {rec['train_seconds']:.0f} s training", flush=True)
         meta["finished"] = i == len(chosen)
-        result = write_outputs(out_dir, meta, records)
+        result = write_outputs(out_dir, meta, _with_others(records, out_dir, budget,
+                                                           base_config, overrides, n_train))
     return result
+
+
+def _with_others(records: dict[str, dict], out_dir: Path, budget: int, base_config,
+                 overrides, n_train: int) -> dict[str, dict]:
+    """``records`` plus the finished records of other settings in ``OUT/runs`` with the same
+    budget and config (another ``parta2 ablate`` into the same ``OUT``), in table order."""
+    from parta2.engine.config import config_to_dict
+
+    merged = {}
+    for s in SETTINGS:
+        if s.name in records:
+            merged[s.name] = records[s.name]
+            continue
+        path = out_dir / "runs" / s.name / "ablation_record.json"
+        if not path.is_file():
+            continue
+        rec = json.loads(path.read_text())
+        try:
+            cfg = setting_config(s, base_config, overrides, budget, n_train)
+        except ConfigError:
+            continue
+        if rec.get("budget") == budget and rec.get("config") == _plain(config_to_dict(cfg)):
+            merged[s.name] = rec
+    return merged
 
 
 def write_outputs(out_dir: Path, meta: dict, records: dict[str, dict]) -> dict:
@@ -343,7 +375,7 @@ def write_outputs(out_dir: Path, meta: dict, records: dict[str, dict]) -> dict:
               "comparisons": comparisons, "noise": noise}
     for name, text in (("ablation.json", json.dumps(result, indent=2, allow_nan=True)),
                        ("ablation.md", render_markdown(result))):
-        tmp = out_dir / (name + ".tmp")
+        tmp = out_dir / f"{name}.{os.getpid()}.tmp"  # several ablate processes may share OUT
         tmp.write_text(text + "\n")
         tmp.replace(out_dir / name)
     return result
@@ -367,8 +399,6 @@ def _meta(data_root: Path, budget: int, base_config, overrides, cfg, n_train: in
                 break
     except OSError:
         pass
-    import os
-
     return {
         "command": command, "data": str(data_root), "train_frames": n_train, "val_frames": n_val,
         "budget": budget, "batch_size": cfg.train.batch_size, "seed": cfg.train.seed,
@@ -463,7 +493,7 @@ def compare(records: dict[str, dict]) -> tuple[list[dict], dict]:
         for kind, qty, p_ref, p_set, a, b, a11, b11, nz in items:
             delta = b - a if a is not None and b is not None else None
             d11 = b11 - a11 if a11 is not None and b11 is not None else None
-            both_zero = qty != "recall" and a == 0.0 and b == 0.0
+            both_zero = a == 0.0 and b == 0.0
             verdict = _verdict(delta, p_set - p_ref, nz, both_zero)
             extra = (" R40, " + _d(d11) + " R11") if d11 is not None else ""
             out.append({
@@ -546,6 +576,8 @@ def render_markdown(result: dict) -> str:
         for n in other:
             s = _BY_NAME.get(n)
             po = s.paper.other if s is not None and s.paper is not None else {}
+            if n == "full":
+                po = FULL_T6.other
             pc = _f(po["Cyclist"][1]) if "Cyclist" in po else "—"
             pp = _f(po["Pedestrian"][1]) if "Pedestrian" in po else "—"
             lines.append(f"| `{n}` | {_f(_metric(records[n], 'Cyclist/AP_R40/3d/moderate'))} | "

@@ -3,11 +3,12 @@
 Shapes: N input rows, M output rows, Cin / Cout channels, K kernel offsets,
 P rulebook pairs (see :mod:`parta2.sparse.rulebook`).
 
-Forward, per group of rulebook pairs (a few offsets, <= 16 MB of rows): gather the
-input rows (``index_select``), one ``mm`` per offset with ``W[k]`` (Cin, Cout),
-then scatter-add into the output rows as ``out.addmm_(S, y)`` with a cached 0/1
-sparse CSR matrix ``S`` (targets x pairs); the submanifold centre offset is one
-dense ``x @ W[centre]``. Backward runs the same pairs the other way for the input
+Forward, per group of rulebook pairs (a few offsets, <= 4 MB of rows): gather the
+input rows (``index_select``), one ``bmm`` over the group's ``chunk``-row blocks
+with each block's ``W[k]`` (Cin, Cout) -- one call instead of one ``mm`` per
+offset, which matters when torch runs several threads -- then scatter-add into
+the output rows as ``out.addmm_(S, y)`` with a cached 0/1 sparse CSR matrix ``S``
+(targets x pairs); the submanifold centre offset is one dense ``x @ W[centre]``. Backward runs the same pairs the other way for the input
 gradient, and reduces the weight gradient over fixed ``chunk``-row blocks with
 one ``bmm`` per group followed by an in-order ``index_add_``.
 
@@ -50,6 +51,17 @@ def _mm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
     torch.mm(a[:, :MAX_REDUCTION], b[:MAX_REDUCTION], out=out)
     for s in range(MAX_REDUCTION, red, MAX_REDUCTION):
         out.addmm_(a[:, s:s + MAX_REDUCTION], b[s:s + MAX_REDUCTION])
+
+
+def _bmm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` (batched) with reductions of at most MAX_REDUCTION per GEMM call."""
+    red = a.shape[2]
+    if red <= MAX_REDUCTION:
+        return torch.bmm(a, b)
+    out = torch.bmm(a[:, :, :MAX_REDUCTION], b[:, :MAX_REDUCTION])
+    for s in range(MAX_REDUCTION, red, MAX_REDUCTION):
+        out.baddbmm_(a[:, :, s:s + MAX_REDUCTION], b[:, s:s + MAX_REDUCTION])
+    return out
 
 
 def _chunked_tn(a: torch.Tensor, b: torch.Tensor, chunk: int) -> torch.Tensor:
@@ -105,12 +117,13 @@ class _SparseConvFunction(torch.autograd.Function):
         if rb.num_pairs:
             max_rows = _group_rows(rb, max(cin, cout))
             scatter = rb.scatter_matrices(max_rows, "out", dtype)
-            rows_in = rb.gather_rows("in")
-            for (start, stop, segs), s_out in zip(rb.groups(max_rows), scatter):
-                xg = x.index_select(0, rows_in[start:stop])  # (rows, Cin)
-                yg = x.new_empty(stop - start, cout)
-                for k, a, b in segs:
-                    _mm(xg[a:b], w[k], yg[a:b])
+            rows_in = rb.in_rows
+            ch = rb.chunk
+            for (start, stop, _), s_out in zip(rb.groups(max_rows), scatter):
+                nc = (stop - start) // ch
+                xg = x.index_select(0, rows_in[start:stop]).view(nc, ch, cin)
+                wc = w.index_select(0, rb.chunk_offsets[start // ch:stop // ch])  # (nc, Cin, Cout)
+                yg = _bmm(xg, wc).view(stop - start, cout)  # one GEMM per chunk, one call
                 out.addmm_(s_out, yg)  # out[out_rows] += yg, padding pairs left out
         ctx.rulebook = rb
         ctx.has_bias = bias is not None
@@ -144,20 +157,20 @@ class _SparseConvFunction(torch.autograd.Function):
             max_rows = _group_rows(rb, max(cin, cout))
             scatter = rb.scatter_matrices(max_rows, "in", dtype) if need_x else None
             pads = rb.padding_positions(max_rows) if need_w else None
-            rows_in, rows_out = rb.gather_rows("in"), rb.gather_rows("out")
-            for i, (start, stop, segs) in enumerate(rb.groups(max_rows)):
+            rows_in, rows_out = rb.in_rows, rb.out_rows
+            ch = rb.chunk
+            for i, (start, stop, _) in enumerate(rb.groups(max_rows)):
+                c0, c1 = start // ch, stop // ch
+                offs = rb.chunk_offsets[c0:c1]
                 gg = g.index_select(0, rows_out[start:stop])  # (rows, Cout)
                 if need_x:
-                    dxg = x.new_empty(stop - start, cin)
-                    for k, a, b in segs:
-                        _mm(gg[a:b], wt[k], dxg[a:b])
-                    dx.addmm_(scatter[i], dxg)  # dx[in_rows] += dxg
+                    dxg = _bmm(gg.view(c1 - c0, ch, cout), wt.index_select(0, offs))
+                    dx.addmm_(scatter[i], dxg.view(stop - start, cin))  # dx[in_rows] += dxg
                 if need_w:
                     gg.index_fill_(0, pads[i], 0)  # padding pairs add nothing
                     xg = x.index_select(0, rows_in[start:stop])
-                    part = _chunked_tn(xg, gg, rb.chunk)  # (nc, Cin, Cout)
-                    c0, c1 = start // rb.chunk, stop // rb.chunk
-                    dw.index_add_(0, rb.chunk_offsets[c0:c1], part.view(c1 - c0, -1))
+                    part = _chunked_tn(xg, gg, ch)  # (nc, Cin, Cout)
+                    dw.index_add_(0, offs, part.view(c1 - c0, -1))
         grad_x = dx.to(features.dtype) if need_x else None
         grad_w = None
         if need_w:

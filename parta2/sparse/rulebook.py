@@ -20,12 +20,13 @@ Kernel offset ``k = (iz * ky + iy) * kx + ix`` is the weight slice
   ``(b, z, y, x)``) of all such ``o`` -- exactly the dense receptive field of the
   active inputs.
 
-Pairs are grouped by offset and every group is padded with sentinel pairs
-(rows ``num_in`` / ``num_out``) to a multiple of ``chunk`` rows, so that weight
-gradients reduce over fixed-size chunks in a fixed order (thread-count
-independent; see :mod:`parta2.sparse.functional`). The kernels gather padding
-pairs from row 0, leave them out of every scatter and zero them before the
-weight-gradient reduction.
+Pairs are grouped by offset and every group is padded (``pad`` mask) to a
+multiple of ``chunk`` rows, so that weight gradients reduce over fixed-size
+chunks in a fixed order (thread-count independent; see
+:mod:`parta2.sparse.functional`). Padding pairs point at row 0: the kernels
+gather them, leave them out of every scatter and zero them before the
+weight-gradient reduction. Rows are int32 (half the memory; ``index_select``
+and the CSR scatter take int32 indices).
 """
 
 from __future__ import annotations
@@ -63,8 +64,9 @@ class Rulebook:
     """Input/output row pairs of one sparse convolution, grouped by kernel offset.
 
     Attributes:
-        in_rows: (P,) int64 input row of each pair; padding pairs hold ``num_in``.
-        out_rows: (P,) int64 output row of each pair; padding pairs hold ``num_out``.
+        in_rows: (P,) int32 input row of each pair (padding pairs: 0).
+        out_rows: (P,) int32 output row of each pair (padding pairs: 0).
+        pad: (P,) bool, True for the padding pairs.
         segments: ``(offset, start, stop)`` per non-empty offset group (``stop - start`` is a
             multiple of ``chunk``); Python ints.
         chunk: rows per weight-gradient chunk.
@@ -77,6 +79,7 @@ class Rulebook:
 
     in_rows: torch.Tensor
     out_rows: torch.Tensor
+    pad: torch.Tensor
     segments: list[tuple[int, int, int]]
     chunk: int
     chunk_offsets: torch.Tensor
@@ -101,7 +104,7 @@ class Rulebook:
         """The rulebook of the inverse convolution: every pair reversed (M inputs, N outputs)."""
         if self.identity_offset is not None:
             raise ValueError("a submanifold rulebook has no inverse")
-        return Rulebook(self.out_rows, self.in_rows, self.segments, self.chunk,
+        return Rulebook(self.out_rows, self.in_rows, self.pad, self.segments, self.chunk,
                         self.chunk_offsets, self.num_out, self.num_in, self.kernel_size)
 
     def groups(self, max_rows: int) -> list[tuple[int, int, list[tuple[int, int, int]]]]:
@@ -126,23 +129,12 @@ class Rulebook:
         self._groups[max_rows] = out
         return out
 
-    def gather_rows(self, side: str) -> torch.Tensor:
-        """(P,) rows to gather for each pair (``side`` "in" or "out"): padding pairs read row 0."""
-        cached = self._tables.get(("gather", side))
-        if cached is None:
-            rows, n = (self.in_rows, self.num_in) if side == "in" else (self.out_rows,
-                                                                        self.num_out)
-            cached = torch.where(rows == n, torch.zeros_like(rows), rows)
-            self._tables[("gather", side)] = cached
-        return cached
-
     def padding_positions(self, max_rows: int) -> list[torch.Tensor]:
         """Per row group of :meth:`groups`: positions (relative to the group) of padding pairs."""
         key = ("pad", max_rows)
         cached = self._tables.get(key)
         if cached is None:
-            pad = self.in_rows == self.num_in
-            cached = [pad[start:stop].nonzero().squeeze(1)
+            cached = [self.pad[start:stop].nonzero().squeeze(1)
                       for start, stop, _ in self.groups(max_rows)]
             self._tables[key] = cached
         return cached
@@ -163,16 +155,16 @@ class Rulebook:
         n_target = self.num_out if side == "out" else self.num_in
         mats = []
         for start, stop, _ in self.groups(max_rows):
-            r = rows[start:stop]
+            r = rows[start:stop].masked_fill(self.pad[start:stop], n_target)
             order = torch.argsort(r, stable=True)  # padding (= n_target) sorts last
             counts = torch.bincount(r, minlength=n_target + 1)[:n_target]
-            crow = torch.zeros(n_target + 1, dtype=torch.int64, device=r.device)
+            crow = torch.zeros(n_target + 1, dtype=torch.int32, device=r.device)
             torch.cumsum(counts, 0, out=crow[1:])
             nnz = int(crow[-1])
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
                 mats.append(torch.sparse_csr_tensor(
-                    crow, order[:nnz], torch.ones(nnz, dtype=dtype, device=r.device),
+                    crow, order[:nnz].int(), torch.ones(nnz, dtype=dtype, device=r.device),
                     size=(n_target, stop - start)))
         self._tables[key] = mats
         return mats
@@ -184,12 +176,13 @@ class Rulebook:
         table = self._tables.get("nbr")
         if table is None:
             k = self.kernel_volume
-            offsets = self.chunk_offsets.repeat_interleave(self.chunk)  # (P,)
-            table = torch.full(((self.num_out + 1) * k,), self.num_in, dtype=torch.int64,
+            real = ~self.pad
+            offsets = self.chunk_offsets.repeat_interleave(self.chunk)[real]  # (P_real,)
+            table = torch.full((self.num_out * k,), self.num_in, dtype=torch.int64,
                                device=self.in_rows.device)
-            # Padding pairs all write num_in into the sentinel row num_out: deterministic.
-            table.index_put_((self.out_rows * k + offsets,), self.in_rows)
-            table = table.view(self.num_out + 1, k)[: self.num_out]
+            table.index_put_((self.out_rows[real].long() * k + offsets,),
+                             self.in_rows[real].long())
+            table = table.view(self.num_out, k)
             self._tables["nbr"] = table
         return table
 
@@ -210,10 +203,11 @@ def _assemble(counts: list[int], rows_in: torch.Tensor, rows_out: torch.Tensor,
               kernel_size: tuple[int, int, int], identity_offset: int | None) -> Rulebook:
     """Pack pairs (consecutive runs of ``counts[s]`` pairs per segment ``s``, whose kernel offset
     is ``seg_offsets[s]``) into chunk-padded offset groups."""
+    if max(num_in, num_out) >= 2**31:
+        raise ValueError("more than 2**31 - 1 sites")
     device = rows_in.device
     chunk = _choose_chunk(counts)
-    segments, chunk_off = [], []
-    parts_in, parts_out = [], []
+    segments, chunk_off, parts_in, parts_out, parts_pad = [], [], [], [], []
     pos = src = 0
     for c, off in zip(counts, seg_offsets):
         if not c:
@@ -223,17 +217,23 @@ def _assemble(counts: list[int], rows_in: torch.Tensor, rows_out: torch.Tensor,
         chunk_off += [off] * (p // chunk)
         parts_in.append(rows_in[src:src + c])
         parts_out.append(rows_out[src:src + c])
-        if p > c:
-            parts_in.append(torch.full((p - c,), num_in, dtype=torch.int64, device=device))
-            parts_out.append(torch.full((p - c,), num_out, dtype=torch.int64, device=device))
+        parts_pad.append((c, p - c))
         pos += p
         src += c
-    empty = torch.zeros(0, dtype=torch.int64, device=device)
-    in_rows = torch.cat(parts_in) if parts_in else empty
-    out_rows = torch.cat(parts_out) if parts_out else empty
-    return Rulebook(in_rows, out_rows, segments, chunk,
-                    torch.tensor(chunk_off, dtype=torch.int64, device=device),
-                    num_in, num_out, kernel_size, identity_offset)
+    if not segments:
+        empty = torch.zeros(0, dtype=torch.int32, device=device)
+        return Rulebook(empty, empty, empty.bool(), [], chunk, empty.long(), num_in, num_out,
+                        kernel_size, identity_offset)
+    zeros = torch.zeros(chunk, dtype=torch.int32, device=device)
+    ins, outs = [], []
+    for a, b, (c, extra) in zip(parts_in, parts_out, parts_pad):
+        ins += [a.int(), zeros[:extra]] if extra else [a.int()]
+        outs += [b.int(), zeros[:extra]] if extra else [b.int()]
+    lengths = torch.tensor([v for c, extra in parts_pad for v in (c, extra)], device=device)
+    pad = torch.tensor([False, True], device=device).repeat(len(parts_pad))
+    return Rulebook(torch.cat(ins), torch.cat(outs), pad.repeat_interleave(lengths), segments,
+                    chunk, torch.tensor(chunk_off, dtype=torch.int64, device=device), num_in,
+                    num_out, kernel_size, identity_offset)
 
 
 def _coords(x: SparseTensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -283,8 +283,9 @@ def subm_rulebook(x: SparseTensor, kernel_size: tuple[int, int, int]) -> Ruleboo
     odd = kz % 2 == 1 and ky % 2 == 1 and kx % 2 == 1
     device = x.indices.device
     if n == 0 or k_vol == 1:
-        empty = torch.zeros(0, dtype=torch.int64, device=device)
-        return Rulebook(empty, empty, [], MIN_CHUNK, empty, n, n, kernel_size, centre)
+        empty = torch.zeros(0, dtype=torch.int32, device=device)
+        return Rulebook(empty, empty, empty.bool(), [], MIN_CHUNK, empty.long(), n, n,
+                        kernel_size, centre)
     keys, sorted_keys, order, (_, hp, wp) = _site_keys(x, half)
 
     # Kernel rows (iz, iy) to search, with the number of x offsets used from each.

@@ -181,12 +181,14 @@ def test_rulebook_padding_invariants(sp):
     assert rb.identity_offset == 13 and rb.num_in == rb.num_out == n
     assert rb.chunk <= MAX_CHUNK and rb.num_pairs % rb.chunk == 0
     assert rb.chunk_offsets.numel() == rb.num_pairs // rb.chunk
-    real = rb.in_rows < n
-    assert torch.equal(real, rb.out_rows < n)
+    assert rb.in_rows.dtype == torch.int32 and rb.pad.shape == rb.in_rows.shape
+    real = ~rb.pad
+    assert bool((rb.in_rows[rb.pad] == 0).all()) and bool((rb.out_rows[rb.pad] == 0).all())
     # symmetric: the reversed pair set equals the pair set (offset k <-> 26 - k)
     offs = rb.chunk_offsets.repeat_interleave(rb.chunk)[real]
-    pairs = torch.stack([rb.in_rows[real], rb.out_rows[real], offs], 1)
-    mirrored = torch.stack([rb.out_rows[real], rb.in_rows[real], 26 - offs], 1)
+    ins, outs = rb.in_rows[real].long(), rb.out_rows[real].long()
+    pairs = torch.stack([ins, outs, offs], 1)
+    mirrored = torch.stack([outs, ins, 26 - offs], 1)
 
     def canon(t):
         key = (t[:, 0] * n + t[:, 1]) * 27 + t[:, 2]
