@@ -70,19 +70,18 @@ def simulate_scan(seed: int = 0, beams: int = 64, azimuth_step_deg: float = 0.26
     cy = (torch.rand(m, generator=g, dtype=f64) * 2 - 1) * cx.clamp(max=10.0) * 0.9
     yaw = torch.rand(m, generator=g, dtype=f64) * math.pi
     centre = torch.stack([cx, cy, sizes[:, 2] / 2], -1)
-    c, s = torch.cos(-yaw), torch.sin(-yaw)
-    rel = origin[None] - centre  # (M, 3) ray origin in each box frame (before rotation)
-    o_box = torch.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], -1)
-    d_box = torch.stack([c[None] * d[:, None, 0] - s[None] * d[:, None, 1],
-                         s[None] * d[:, None, 0] + c[None] * d[:, None, 1],
-                         d[:, None, 2].expand(-1, m)], -1)  # (R, M, 3)
-    inv = 1.0 / d_box
-    t1 = (-sizes[None] / 2 - o_box[None]) * inv
-    t2 = (sizes[None] / 2 - o_box[None]) * inv
-    t_in = torch.minimum(t1, t2).amax(-1)
-    t_out = torch.maximum(t1, t2).amin(-1)
-    hit = (t_out >= t_in) & (t_in > 0)
-    t = torch.minimum(t, torch.where(hit, t_in, torch.full_like(t_in, float("inf"))).amin(-1))
+    for i in range(m):  # ray / oriented-box slab test, one box at a time (small memory)
+        c, s = math.cos(-float(yaw[i])), math.sin(-float(yaw[i]))
+        rel = origin - centre[i]  # ray origin relative to the box centre
+        o_box = torch.stack([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1], rel[2]])
+        d_box = torch.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+        inv = 1.0 / d_box
+        t1 = (-sizes[i] / 2 - o_box) * inv
+        t2 = (sizes[i] / 2 - o_box) * inv
+        t_in = torch.minimum(t1, t2).amax(1)
+        t_out = torch.maximum(t1, t2).amin(1)
+        hit = (t_out >= t_in) & (t_in > 0) & (t_in < t)
+        t = torch.where(hit, t_in, t)
     t = t * (1 + 0.003 * torch.randn(t.shape, generator=g, dtype=f64))  # range noise
     ok = torch.isfinite(t)
     pts = origin[None] + t[ok, None] * d[ok]
@@ -281,12 +280,14 @@ def _spconv_installed() -> bool:
 
 
 def main(argv: list[str] | None = None) -> dict:
+    """Run the benchmark; ``argv`` as the command line (``None``: defaults). Returns a flat dict
+    of figures (name -> value) for ``benchmarks/run_all.py``."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-spconv", action="store_true")
     p.add_argument("--child", choices=["torch", "spconv"], help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+    args = p.parse_args([] if argv is None else argv)
     if args.child:
         print(json.dumps(run_config(args.child, args.threads, args.runs)))
         return {}
@@ -296,27 +297,41 @@ def main(argv: list[str] | None = None) -> dict:
     if not args.no_spconv and _spconv_installed():
         configs.append(("spconv", 1))
     load = os.getloadavg()
-    results = {"load_avg_before": load, "configs": [_child(b, t, args.runs) for b, t in configs]}
-    results["load_avg_after"] = os.getloadavg()
+    runs = [_child(b, t, args.runs) for b, t in configs]
+    load_after = os.getloadavg()
     print(f"Part-A2 UNet, KITTI-like scan; load average before {load[0]:.2f}, "
-          f"after {results['load_avg_after'][0]:.2f} (shared machine: figures are noisy)")
-    first = results["configs"][0]
+          f"after {load_after[0]:.2f} on {os.cpu_count()} cores (shared machine: noisy figures)")
+    first = runs[0]
     if "voxels" in first:
         print(f"voxels {first['voxels']}, sites per encoder level {first['sites_per_level']}, "
               f"BEV sites {first['bev_sites']}")
     print(f"{'backend':<16}{'threads':>8}{'forward ms':>12}{'fwd+bwd ms':>12}{'peak RSS MB':>13}")
-    for r in results["configs"]:
+    figures: dict = {"voxels": first.get("voxels"), "load_avg_before": round(load[0], 2),
+                     "load_avg_after": round(load_after[0], 2)}
+    for r in runs:
+        name = "parta2.sparse" if r["backend"] == "torch" else "spconv (CPU)"
+        tag = f"{'parta2' if r['backend'] == 'torch' else 'spconv'} {r['threads']}T"
         if "error" in r:
-            print(f"{r['backend']:<16}{r['threads']:>8}  error: {r['error']}")
+            print(f"{name:<16}{r['threads']:>8}  error: {r['error']}")
+            figures[f"{tag} error"] = r["error"]
             continue
         fb = f"{r['fwd_bwd_ms']:.0f}" if r.get("fwd_bwd_ms") is not None else "failed"
-        name = "parta2.sparse" if r["backend"] == "torch" else "spconv (CPU)"
         print(f"{name:<16}{r['threads']:>8}{r['forward_ms']:>12.0f}{fb:>12}"
               f"{r['peak_rss_mb']:>13.0f}")
+        figures[f"{tag} forward ms"] = round(r["forward_ms"], 1)
+        figures[f"{tag} fwd+bwd ms"] = (round(r["fwd_bwd_ms"], 1)
+                                        if r.get("fwd_bwd_ms") is not None else "failed")
+        figures[f"{tag} peak RSS MB"] = round(r["peak_rss_mb"])
         if r.get("fwd_bwd_error"):
             print(f"    backward: {r['fwd_bwd_error']}")
-    return results
+            figures[f"{tag} backward error"] = r["fwd_bwd_error"]
+    sums = {r["backend"]: r.get("point_feature_checksum") for r in runs if "error" not in r}
+    if "torch" in sums and "spconv" in sums:
+        rel = abs(sums["torch"] - sums["spconv"]) / max(abs(sums["spconv"]), 1e-12)
+        print(f"same weights, |point features| sums agree to {rel:.1e} (relative)")
+        figures["torch vs spconv output checksum rel diff"] = float(f"{rel:.2e}")
+    return figures
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])

@@ -33,7 +33,9 @@ called "within noise".
 Budget. ``train.epochs`` is set to the fewest epochs holding ``budget`` steps and
 training stops after exactly ``budget`` steps (``train(max_steps=...)``), so the
 cosine schedule is identical across settings; in-training evaluation is off
-(``train.eval_split: ""``), the final model (``last.pt``) is evaluated.
+(``train.eval_split: ""``), the final model (``last.pt``) is evaluated. A larger
+``--budget`` into the same ``OUT`` extends the runs (bit-exact resume) when the
+config is unchanged, i.e. when both budgets need the same number of epochs.
 
 Config. The anchor settings start from ``--config`` (default
 ``configs/parta2_anchor_synth_small.yaml``); the ``free`` setting takes its ``model``
@@ -65,6 +67,7 @@ __all__ = [
     "setting_config",
     "run_ablation",
     "compare",
+    "summary",
     "render_markdown",
     "ablate_from_args",
 ]
@@ -270,21 +273,28 @@ def run_setting(setting: Setting, cfg, data_root: Path, run_dir: Path, budget: i
     comps = components or default_components()
     record_path = run_dir / "ablation_record.json"
     cfg_dict = _plain(config_to_dict(cfg))
-    if record_path.is_file():
-        old = json.loads(record_path.read_text())
-        if old.get("config") == cfg_dict and old.get("budget") == budget:
-            return old
+    old = json.loads(record_path.read_text()) if record_path.is_file() else {}
+    if old.get("config") == cfg_dict and old.get("budget") == budget:
+        return old
     saved = run_dir / "config.yaml"
     if saved.is_file() and _plain(load_yaml(saved)) != cfg_dict:
         raise Parta2Error(f"{run_dir} holds a run of another config; remove it or choose "
                           "another --out")
     t0 = time.perf_counter()
     done = _done_steps(run_dir)
+    if done > budget:
+        raise Parta2Error(f"{run_dir} has trained {done} steps, more than --budget {budget}; "
+                          "choose another --out")
     if done < budget:
         train(cfg, data_root, run_dir, resume=done > 0, device=device, components=comps,
               max_steps=budget, progress=progress)
     steps = _done_steps(run_dir)
+    if steps < budget:  # Ctrl-C / SIGTERM: train() wrote last.pt and returned early
+        raise Parta2Error(f"{setting.name}: training stopped at step {steps} of {budget}; "
+                          "run the same command again to resume")
     t_train = time.perf_counter() - t0
+    if old.get("config") == cfg_dict and old.get("steps") == done:  # extends a smaller budget
+        t_train += float(old.get("train_seconds") or 0.0)
     model, run_cfg = model_from_checkpoint(run_dir / "checkpoints" / "last.pt", device=device,
                                            build_model=comps.build_model)
     val = comps.build_dataset(run_cfg, data_root, "val", False)
@@ -296,7 +306,7 @@ def run_setting(setting: Setting, cfg, data_root: Path, run_dir: Path, budget: i
         "name": setting.name, "description": setting.description,
         "overrides": list(setting.overrides), "variant": setting.variant,
         "budget": budget, "steps": steps, "train_seconds": t_train,
-        "seconds_per_step": t_train / max(steps - done, 1) if done < budget else None,
+        "seconds_per_step": t_train / steps if done == 0 or old.get("steps") == done else None,
         "eval_seconds": time.perf_counter() - t1, "val_frames": result.get("num_frames"),
         "seconds_per_frame": result.get("seconds_per_frame"),
         "num_parameters": sum(p.numel() for p in model.parameters()),
@@ -406,6 +416,7 @@ def _meta(data_root: Path, budget: int, base_config, overrides, cfg, n_train: in
         "machine": f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} "
                    f"({torch.get_num_threads()} threads)",
         "date": time.strftime("%Y-%m-%d %H:%M"), "finished": False,
+        "schedule_steps": cfg.train.epochs * max(math.ceil(n_train / cfg.train.batch_size), 1),
     }
 
 
@@ -422,15 +433,22 @@ def _metric(rec: dict | None, key: str) -> float | None:
 _METRICS = {  # name in the comparisons -> flat metric key
     "3d_r40": f"{CAR}/AP_R40/3d/moderate",
     "3d_r11": f"{CAR}/AP_R11/3d/moderate",
+    "3d05_r40": f"{CAR}@relaxed/AP_R40/3d/moderate",
+    "3d05_r11": f"{CAR}@relaxed/AP_R11/3d/moderate",
+    "bev_r40": f"{CAR}/AP_R40/bev/moderate",
     "recall": f"recall/{CAR}/0.7/100",
+    "recall05": f"recall/{CAR}/0.5/100",
 }
+_OTHERS = ("Cyclist", "Pedestrian")
+#: signal-carrying verdicts (the others say why there is nothing to compare)
+_MEASURED = ("same direction", "opposite direction", "within noise")
 
 
 def _verdict(ours: float | None, paper: float, noise: float | None, both_zero: bool) -> str:
     if ours is None:
         return "not measured"
     if both_zero:
-        return "no signal (both 0 AP)"
+        return "no signal (both 0)"
     if noise is not None and abs(ours) <= noise:
         return "within noise"
     if abs(paper) < 1e-9:
@@ -438,72 +456,92 @@ def _verdict(ours: float | None, paper: float, noise: float | None, both_zero: b
     return "same direction" if (ours > 0) == (paper > 0) else "opposite direction"
 
 
-def _sentence(kind: str, what: str, p_ref: float, p_set: float, o_ref, o_set, o_delta,
-              extra: str, verdict: str, noise: float | None) -> str:
-    p_delta = p_set - p_ref
-    ours = (f"we measure {_f(o_ref)} -> {_f(o_set)} ({_d(o_delta)}{extra})"
-            if o_delta is not None else "we have no number")
+def _sentence(c: dict, what: str) -> str:
+    p_delta, o_delta, verdict, noise = c["paper_delta"], c["ours_delta"], c["verdict"], c["noise"]
+    extra = f" R40, {_d(c['ours_delta_r11'])} R11" if c["ours_delta_r11"] is not None else ""
+    ours = (f"we measure {_f(c['ours_reference'])} -> {_f(c['ours_setting'])} "
+            f"({_d(o_delta)}{extra})" if o_delta is not None else "we have no number")
     size = ""
     if verdict == "same direction" and abs(p_delta) > 1e-9:
         size = f", {abs(o_delta) / abs(p_delta):.1f}x the paper's size"
     yard = f" (seed spread {noise:.2f})" if noise is not None else " (no seed replicate run)"
-    tail = yard if verdict in ("within noise", "same direction", "opposite direction") else ""
-    return (f"{what}, {kind}: the paper goes {p_ref:.2f} -> {p_set:.2f} ({_d(p_delta)}); "
-            f"{ours}: {verdict}{size}{tail}.")
+    tail = yard if verdict in _MEASURED else ""
+    return (f"{what}, {c['label']}: the paper goes {c['paper_reference']:.2f} -> "
+            f"{c['paper_setting']:.2f} ({_d(p_delta)}); {ours}: {verdict}{size}{tail}.")
+
+
+def _quantities(pp: PaperRow, pr: PaperRow) -> list[tuple[str, str, float, float, str, str]]:
+    """(label, quantity, paper reference, paper setting, our R40 key, our R11 key or "")."""
+    q = [("Car 3D AP moderate (IoU 0.7)", "car_3d", pr.car_3d[1], pp.car_3d[1],
+          _METRICS["3d_r40"], _METRICS["3d_r11"]),
+         ("Car 3D AP moderate at IoU 0.5 (ours; the paper's Δ is at 0.7)", "car_3d_iou05",
+          pr.car_3d[1], pp.car_3d[1], _METRICS["3d05_r40"], _METRICS["3d05_r11"])]
+    if pp.recall_100 is not None and pr.recall_100 is not None:
+        q += [("Car recall@100 RoIs (IoU 0.7)", "recall", pr.recall_100, pp.recall_100,
+               _METRICS["recall"], ""),
+              ("Car recall@100 RoIs at IoU 0.5 (ours; the paper's Δ is at 0.7)", "recall_iou05",
+               pr.recall_100, pp.recall_100, _METRICS["recall05"], "")]
+    for c in _OTHERS:
+        if c in pp.other and c in pr.other:
+            q.append((f"{c} 3D AP moderate (IoU 0.5)", c.lower() + "_3d", pr.other[c][1],
+                      pp.other[c][1], f"{c}/AP_R40/3d/moderate", f"{c}/AP_R11/3d/moderate"))
+    return q
 
 
 def compare(records: dict[str, dict]) -> tuple[list[dict], dict]:
     """Every (setting, reference) pair of ``records`` against the paper, from measured numbers.
 
+    Quantities: Car 3D AP moderate at the paper's IoU 0.7 and, because short runs
+    often have no detection at 0.7 yet, at IoU 0.5 (KITTI's relaxed overlap) — its
+    direction compared with the paper's 0.7 difference; proposal recall with 100 RoIs
+    (IoU 0.7 and 0.5) where the paper gives recall (Tables 6/1, 7); Cyclist and
+    Pedestrian 3D AP where it gives them (Table 6).
+
     Returns:
-        (comparisons, noise): one dict per compared quantity (Car 3D AP moderate, and
-        proposal recall / other classes where the paper gives them) with the paper's
-        and our values, differences, a verdict and a sentence; ``noise`` the absolute
-        ``full_seed1 - full`` difference of each quantity (None without the replicate).
+        (comparisons, noise): one dict per compared quantity with the paper's and our
+        values, differences (ours: R40; also R11 for AP), a verdict and a sentence;
+        ``noise`` the absolute ``full_seed1 - full`` difference of each quantity's R40
+        number (None without the replicate or the number).
     """
     full, rep = records.get("full"), records.get("full_seed1")
     noise: dict[str, float | None] = {}
-    others = ("Cyclist", "Pedestrian")
-    keys = dict(_METRICS, **{f"{c}_3d_r40": f"{c}/AP_R40/3d/moderate" for c in others})
-    for k, key in keys.items():
-        a, b = _metric(full, key), _metric(rep, key)
-        noise[k] = abs(b - a) if a is not None and b is not None else None
     out: list[dict] = []
     for s in SETTINGS:
         if s.name not in records or s.paper is None or s.reference is None:
             continue
-        ref = records.get(s.reference)
-        rec = records[s.name]
-        pr, pp = s.paper_reference, s.paper
-        what = f"{s.name} vs {s.reference} ({pp.table})"
-        o_ref, o_set = _metric(ref, _METRICS["3d_r40"]), _metric(rec, _METRICS["3d_r40"])
-        r11_ref, r11_set = _metric(ref, _METRICS["3d_r11"]), _metric(rec, _METRICS["3d_r11"])
-        items = [("Car 3D AP moderate", "car_3d", pr.car_3d[1], pp.car_3d[1], o_ref, o_set,
-                  r11_ref, r11_set, noise["3d_r40"])]
-        if pp.recall_100 is not None and pr.recall_100 is not None:
-            items.append(("Car recall@100 RoIs (IoU 0.7)", "recall", pr.recall_100,
-                          pp.recall_100, _metric(ref, _METRICS["recall"]),
-                          _metric(rec, _METRICS["recall"]), None, None, noise["recall"]))
-        for c in others:
-            if c in pp.other and c in pr.other:
-                key = f"{c}/AP_R40/3d/moderate"
-                items.append((f"{c} 3D AP moderate", c.lower() + "_3d", pr.other[c][1],
-                              pp.other[c][1], _metric(ref, key), _metric(rec, key), None, None,
-                              noise[f"{c}_3d_r40"]))
-        for kind, qty, p_ref, p_set, a, b, a11, b11, nz in items:
+        ref, rec = records.get(s.reference), records[s.name]
+        what = f"{s.name} vs {s.reference} ({s.paper.table})"
+        for label, qty, p_ref, p_set, key, key11 in _quantities(s.paper, s.paper_reference):
+            if qty not in noise:
+                a, b = _metric(full, key), _metric(rep, key)
+                noise[qty] = abs(b - a) if a is not None and b is not None else None
+            a, b = _metric(ref, key), _metric(rec, key)
+            a11, b11 = (_metric(ref, key11), _metric(rec, key11)) if key11 else (None, None)
             delta = b - a if a is not None and b is not None else None
-            d11 = b11 - a11 if a11 is not None and b11 is not None else None
-            both_zero = a == 0.0 and b == 0.0
-            verdict = _verdict(delta, p_set - p_ref, nz, both_zero)
-            extra = (" R40, " + _d(d11) + " R11") if d11 is not None else ""
-            out.append({
-                "setting": s.name, "reference": s.reference, "table": pp.table,
-                "quantity": qty, "label": kind, "paper_reference": p_ref, "paper_setting": p_set,
-                "paper_delta": p_set - p_ref, "ours_reference": a, "ours_setting": b,
-                "ours_delta": delta, "ours_delta_r11": d11, "noise": nz, "verdict": verdict,
-                "sentence": _sentence(kind, what, p_ref, p_set, a, b, delta, extra, verdict, nz),
-            })
+            c = {
+                "setting": s.name, "reference": s.reference, "table": s.paper.table,
+                "quantity": qty, "label": label, "metric": key, "paper_reference": p_ref,
+                "paper_setting": p_set, "paper_delta": p_set - p_ref, "ours_reference": a,
+                "ours_setting": b, "ours_delta": delta,
+                "ours_delta_r11": b11 - a11 if a11 is not None and b11 is not None else None,
+                "noise": noise[qty],
+                "verdict": _verdict(delta, p_set - p_ref, noise[qty], a == 0.0 and b == 0.0),
+            }
+            c["sentence"] = _sentence(c, what)
+            out.append(c)
     return out, noise
+
+
+def summary(comparisons: list[dict]) -> str:
+    """One generated sentence: how many comparisons move as the paper's, per quantity."""
+    parts = []
+    for qty in dict.fromkeys(c["quantity"] for c in comparisons):
+        cs = [c for c in comparisons if c["quantity"] == qty]
+        counts = {v: sum(c["verdict"] == v for c in cs) for v in dict.fromkeys(
+            c["verdict"] for c in cs)}
+        parts.append(f"{cs[0]['label']}: " + ", ".join(f"{n} {v}" for v, n in counts.items())
+                     + f" (of {len(cs)})")
+    return "; ".join(parts) + "." if parts else "No comparison yet."
 
 
 # --------------------------------------------------------------------------- the report
@@ -521,47 +559,63 @@ def render_markdown(result: dict) -> str:
     """``ablation.md`` from an ``ablation.json`` content (pure: numbers in, text out)."""
     meta, records, comps = result["meta"], result["settings"], result["comparisons"]
     car = {c["setting"]: c for c in comps if c["quantity"] == "car_3d"}
+    car05 = {c["setting"]: c for c in comps if c["quantity"] == "car_3d_iou05"}
+    sched = meta.get("schedule_steps")
     lines = [
         "# Part-A² ablations on the synthetic world",
         "",
         f"Data `{meta['data']}` ({meta['train_frames']} train / {meta['val_frames']} val frames); "
         f"{meta['budget']} training steps per setting (batch {meta['batch_size']}, seed "
-        f"{meta['seed']}); base config `{meta['base_config']}`"
+        f"{meta['seed']}"
+        + (f"; the cosine lr schedule spans {sched} steps, training stops at the budget"
+           if sched and sched != meta["budget"] else "")
+        + f"); base config `{meta['base_config']}`"
         + (f", `--set {' '.join(meta['overrides'])}`" if meta["overrides"] else "") + ".",
         f"Machine: {meta['machine']}; {meta['date']}."
         + ("" if meta.get("finished") else " **Partial: the ablation is still running.**"),
         "",
         "Paper: Car 3D AP (IoU 0.7), KITTI *val*, moderate, 11 recall positions (the paper's "
         "protocol), tables numbered as in the paper's LaTeX source. Ours: the same metric on "
-        "the synthetic val split, R40 (and R11); BEV is R40; recall is the stage-I proposal "
-        "recall with 100 RoIs at 3D IoU 0.7. Δ is setting − reference of the same table; "
-        "the verdict compares our Δ (R40) with the paper's.",
+        "the synthetic val split, R40 (and R11), plus 3D AP at IoU 0.5 (KITTI's relaxed "
+        "overlap) because short runs may have no detection at 0.7 yet; BEV is R40 at 0.7; "
+        "recall is the stage-I proposal recall with 100 RoIs at 3D IoU 0.7 / 0.5. Δ is "
+        "setting − reference of the same table; a verdict compares the sign of our Δ (R40) "
+        "with the paper's Δ (at 0.7), \"within noise\" when |Δ| is at most the seed spread "
+        "(|full_seed1 − full|).",
         "",
-        "| setting | paper row | paper Car 3D mod | paper Δ | ours 3D mod R40 | R11 | BEV mod R40 "
-        "| recall@100 | ours Δ R40 (R11) | verdict |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| setting | paper row | paper Car 3D mod | paper Δ | ours 3D mod R40 | R11 "
+        "| 3D mod @0.5 R40 | BEV mod R40 | recall@100 0.7 / 0.5 | ours Δ R40 (R11) | Δ @0.5 "
+        "| verdict 0.7 | verdict @0.5 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, rec in records.items():
         s = _BY_NAME.get(name)
-        c = car.get(name)
+        c, c05 = car.get(name), car05.get(name)
         paper = s.paper if s is not None else None
         p_row = f"{paper.table}: {paper.row}" if paper else "—"
         p_ap = f"{paper.car_3d[1]:.2f}" if paper else "—"
         if c is not None:
-            p_delta, o_delta, verdict = _d(c["paper_delta"]), (
-                f"{_d(c['ours_delta'])} ({_d(c['ours_delta_r11'])})"), c["verdict"]
+            p_delta = _d(c["paper_delta"])
+            o_delta = f"{_d(c['ours_delta'])} ({_d(c['ours_delta_r11'])})"
+            o05 = _d(c05["ours_delta"]) if c05 else "n/a"
+            verdict, v05 = c["verdict"], c05["verdict"] if c05 else "n/a"
         elif name == "full_seed1":
-            a = _metric(records.get("full"), _METRICS["3d_r40"])
-            b = _metric(rec, _METRICS["3d_r40"])
-            p_delta, o_delta, verdict = "—", (_d(b - a) if a is not None and b is not None
-                                              else "n/a"), "seed spread"
+            full = records.get("full")
+
+            def spread(key, rec=rec, full=full):
+                a, b = _metric(full, key), _metric(rec, key)
+                return _d(b - a) if a is not None and b is not None else "n/a"
+
+            p_delta, o_delta, o05 = "—", spread(_METRICS["3d_r40"]), spread(_METRICS["3d05_r40"])
+            verdict = v05 = "seed spread"
         else:
-            p_delta, o_delta, verdict = "—", "—", "reference"
+            p_delta, o_delta, o05, verdict, v05 = "—", "—", "—", "reference", "reference"
+        m = {k: _f(_metric(rec, key)) for k, key in _METRICS.items()}
         lines.append(
-            f"| `{name}` | {p_row} | {p_ap} | {p_delta} | {_f(_metric(rec, _METRICS['3d_r40']))} "
-            f"| {_f(_metric(rec, _METRICS['3d_r11']))} "
-            f"| {_f(_metric(rec, f'{CAR}/AP_R40/bev/moderate'))} "
-            f"| {_f(_metric(rec, _METRICS['recall']))} | {o_delta} | {verdict} |")
+            f"| `{name}` | {p_row} | {p_ap} | {p_delta} | {m['3d_r40']} | {m['3d_r11']} "
+            f"| {m['3d05_r40']} | {m['bev_r40']} | {m['recall']} / {m['recall05']} "
+            f"| {o_delta} | {o05} | {verdict} | {v05} |")
+    lines += ["", "Summary (generated): " + summary(comps)]
     lines += ["", "## Row by row", ""]
     lines += [f"- {c['sentence']}" for c in comps] or ["- (no comparison yet)"]
     noise = result.get("noise") or {}

@@ -389,11 +389,19 @@ class _Trainer:
     # ---------------------------------------------------------------- loop
 
     def _epoch_batches(self, epoch: int, start_batch: int):
-        """The loader positioned at ``(epoch, start_batch)`` (its sampler skips the rest)."""
+        """An iterator over the batches of ``epoch`` from ``start_batch`` on (the sampler
+        skips the consumed samples).
+
+        Creating a DataLoader iterator draws its workers' base seed from the global torch
+        RNG unless the loader has its own generator; the global RNG is the model's stream
+        (dropout, RoI sampling) and a resumed run creates its iterator at another point
+        of that stream, so the iterator is made inside a forked RNG.
+        """
         if hasattr(self.train_set, "set_epoch"):
             self.train_set.set_epoch(epoch)
         self.sampler.set_epoch(epoch, start=start_batch * self.tcfg.batch_size)
-        return self.loader
+        with torch.random.fork_rng(devices=[]):
+            return iter(self.loader)
 
     def step(self, batch) -> tuple[bool, Any, float]:
         """One optimisation step; returns (finite, loss floats or None, grad norm)."""

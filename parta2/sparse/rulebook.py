@@ -89,6 +89,9 @@ class Rulebook:
     identity_offset: int | None = None
     _groups: dict = field(default_factory=dict, repr=False)
     _tables: dict = field(default_factory=dict, repr=False)
+    # Scatter matrices, shared with the transposed rulebook (``_flipped``: sides swapped).
+    _scatter: dict = field(default_factory=dict, repr=False)
+    _flipped: bool = False
 
     @property
     def kernel_volume(self) -> int:
@@ -105,7 +108,9 @@ class Rulebook:
         if self.identity_offset is not None:
             raise ValueError("a submanifold rulebook has no inverse")
         return Rulebook(self.out_rows, self.in_rows, self.pad, self.segments, self.chunk,
-                        self.chunk_offsets, self.num_out, self.num_in, self.kernel_size)
+                        self.chunk_offsets, self.num_out, self.num_in, self.kernel_size,
+                        _groups=self._groups, _scatter=self._scatter,
+                        _flipped=not self._flipped)
 
     def groups(self, max_rows: int) -> list[tuple[int, int, list[tuple[int, int, int]]]]:
         """Consecutive segments packed into row groups of <= ``max_rows`` rows (one segment may
@@ -147,8 +152,10 @@ class Rulebook:
         ``target.addmm_(S, values)`` is the scatter-add: row-parallel (each target row sums its
         pairs in a fixed order), so deterministic, and ~1.5x faster than ``index_add_`` on the
         CPU, which radix-sorts its index on every call."""
-        key = (max_rows, side, dtype)
-        cached = self._tables.get(key)
+        # "out" of a transposed rulebook is "in" of the original: one cache for both.
+        physical = {"out": "in", "in": "out"}[side] if self._flipped else side
+        key = (max_rows, physical, dtype)
+        cached = self._scatter.get(key)
         if cached is not None:
             return cached
         rows = self.out_rows if side == "out" else self.in_rows
@@ -166,7 +173,7 @@ class Rulebook:
                 mats.append(torch.sparse_csr_tensor(
                     crow, order[:nnz].int(), torch.ones(nnz, dtype=dtype, device=r.device),
                     size=(n_target, stop - start)))
-        self._tables[key] = mats
+        self._scatter[key] = mats
         return mats
 
     def neighbour_table(self) -> torch.Tensor:

@@ -147,7 +147,11 @@ def toy_model_on_real_data(nan_after: int | None = None) -> Components:
 
 
 def toy_components(num_frames: int = 12, dropout: float = 0.2, nan_after: int | None = None,
-                   drop: bool = True, sleep: float = 0.0) -> Components:
+                   drop: bool = True, sleep: float = 0.0, loader_generator: bool = True
+                   ) -> Components:
+    """``loader_generator=False``: DataLoaders without their own generator, which draw their
+    worker base seed from the global torch RNG at every ``iter()`` (the engine must shield
+    the model's RNG stream from that)."""
     def build_model(cfg):
         return ToyModel(dropout=dropout, nan_after=nan_after, sleep=sleep)
 
@@ -157,9 +161,9 @@ def toy_components(num_frames: int = 12, dropout: float = 0.2, nan_after: int | 
         return ds
 
     def make_loader(dataset, cfg, batch_size, num_workers, sampler=None):
+        gen = torch.Generator().manual_seed(cfg.train.seed) if loader_generator else None
         return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
-                          collate_fn=ToyCollator(dataset, dataset.training, drop),
-                          generator=torch.Generator().manual_seed(cfg.train.seed),
+                          collate_fn=ToyCollator(dataset, dataset.training, drop), generator=gen,
                           persistent_workers=num_workers > 0)
 
     return Components(build_model, build_dataset, make_loader)

@@ -24,9 +24,12 @@ def _assert_same_checkpoints(a, b):
     assert torch.equal(ca["rng"][0]["torch"], cb["rng"][0]["torch"])
 
 
-@pytest.mark.parametrize("k", [4, 6, 13])  # mid-epoch, at an epoch boundary, mid-epoch 3
-def test_resume_is_bit_exact(tmp_path, uninterrupted, k):
-    comps = toy_components()
+@pytest.mark.parametrize("k, loader_generator", [
+    (4, True), (6, True), (13, True),  # mid-epoch, at an epoch boundary, mid-epoch 3
+    (4, False),  # regression: loaders without a generator draw from the global torch RNG
+])
+def test_resume_is_bit_exact(tmp_path, uninterrupted, k, loader_generator):
+    comps = toy_components(loader_generator=loader_generator)
     res = train(toy_config(), tmp_path, tmp_path / "run", components=comps, max_steps=k,
                 progress=False)
     assert not res.finished and res.step == k

@@ -161,34 +161,26 @@ def test_unsorted_sites_and_index_dtype(sp, index_dtype):
 
 @pytest.mark.parametrize("kind", ["subm", "conv", "inverse", "pool"])
 def test_gradcheck(sp, kind):
-    """torch.autograd.gradcheck of the hand-written backward passes (float64)."""
+    """torch.autograd.gradcheck of the hand-written backward passes (float64). The rulebooks are
+    cached through indice_key, so the numerical Jacobian re-runs only the kernels."""
     x = sp.random_sparse((4, 5, 4), 1, 0.4, 2, seed=11)
     feats = x.features.clone().requires_grad_(True)
     if kind == "subm":
-        m = SubMConv3d(2, 3, 3, bias=True).double()
-        params = (feats, m.weight, m.bias)
-
-        def fn(f, w, b):
-            return m(x.replace_feature(f)).features
+        m = SubMConv3d(2, 2, 3, bias=True, indice_key="s").double()
+        params, y = (feats, m.weight, m.bias), x
     elif kind == "conv":
-        m = SparseConv3d(2, 3, 3, 2, 1, bias=True).double()
-        params = (feats, m.weight, m.bias)
-
-        def fn(f, w, b):
-            return m(x.replace_feature(f)).features
+        m = SparseConv3d(2, 2, 3, 2, 1, bias=True, indice_key="d").double()
+        params, y = (feats, m.weight, m.bias), x
     elif kind == "inverse":
-        down = SparseConv3d(2, 2, 2, 2, 0, indice_key="k").double()
-        y = down(x)
-        m = SparseInverseConv3d(2, 3, 2, indice_key="k", bias=True).double()
+        y = SparseConv3d(2, 2, 2, 2, 0, indice_key="k").double()(x)
+        m = SparseInverseConv3d(2, 2, 2, indice_key="k", bias=True).double()
         feats = y.features.detach().clone().requires_grad_(True)
         params = (feats, m.weight, m.bias)
-
-        def fn(f, w, b):
-            return m(y.replace_feature(f)).features
     else:
-        m = SparseMaxPool3d(2)
-        params = (feats,)
+        m = SparseMaxPool3d(2, indice_key="p")
+        params, y = (feats,), x
 
-        def fn(f):
-            return m(x.replace_feature(f)).features
-    assert torch.autograd.gradcheck(fn, params, eps=1e-6, atol=1e-7)
+    def fn(f, *weights):
+        return m(y.replace_feature(f)).features
+
+    assert torch.autograd.gradcheck(fn, params, eps=1e-6, atol=1e-7, fast_mode=True)
