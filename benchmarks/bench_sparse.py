@@ -14,7 +14,8 @@ conv_out SparseConv (3,1,1) stride (2,1,1) 64->128, decoder up-blocks 64-64-32-1
 (residual lateral block, concat, SubM, channel reduction, inverse conv; the last
 block a SubM), BatchNorm1d + ReLU after every convolution.
 
-Each configuration runs in its own subprocess (so peak RSS is its own):
+Each configuration runs in its own subprocess (so peak RSS is its own; with
+``OMP_WAIT_POLICY=PASSIVE`` unless the environment sets it, see ``_child``):
 parta2.sparse with ``--threads`` threads and spconv's CPU build with 1 thread
 (its only correct setting; it races with more). Forward is timed in eval mode
 under ``no_grad``; forward + backward in train mode with loss
@@ -39,7 +40,8 @@ from functools import partial
 import torch
 from torch import nn
 
-GRID = (41, 1600, 1408)  # (z, y, x) voxels: z [-3, 1] m at 0.1 (+1 as OpenPCDet), x [0, 70.4], y [-40, 40]
+# (z, y, x) voxels: z [-3, 1] m at 0.1 m (+1 as OpenPCDet), y [-40, 40], x [0, 70.4] at 0.05 m
+GRID = (41, 1600, 1408)
 VOXEL = (0.05, 0.05, 0.1)  # x, y, z metres
 RANGE_MIN = (0.0, -40.0, -3.0)
 
@@ -237,11 +239,13 @@ def run_config(backend: str, threads: int, runs: int, backward: bool = True) -> 
     result["bev_sites"] = int(bev.features.shape[0])
     result["point_feature_checksum"] = float(u1.features.double().abs().sum())
     result["forward_ms"], result["forward_runs_ms"] = _median_ms(forward, runs)
+    out_shape, bev_shape = u1.features.shape, bev.features.shape
+    del u1, bev, levels  # their rulebook caches would stay alive during training
 
     if backward:
         net.train()
-        r1 = torch.randn(u1.features.shape, generator=torch.Generator().manual_seed(1))
-        r2 = torch.randn(bev.features.shape, generator=torch.Generator().manual_seed(2))
+        r1 = torch.randn(out_shape, generator=torch.Generator().manual_seed(1))
+        r2 = torch.randn(bev_shape, generator=torch.Generator().manual_seed(2))
 
         def step():
             net.zero_grad(set_to_none=True)
@@ -262,6 +266,9 @@ def _child(backend: str, threads: int, runs: int) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--child", backend,
            "--threads", str(threads), "--runs", str(runs)]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    # Idle OpenMP threads sleep instead of spinning: on a shared, oversubscribed machine
+    # spinning threads make every parallel op wait for a descheduled partner (10-20x slower).
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False,
                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
@@ -300,14 +307,16 @@ def main(argv: list[str] | None = None) -> dict:
     runs = [_child(b, t, args.runs) for b, t in configs]
     load_after = os.getloadavg()
     print(f"Part-A2 UNet, KITTI-like scan; load average before {load[0]:.2f}, "
-          f"after {load_after[0]:.2f} on {os.cpu_count()} cores (shared machine: noisy figures)")
+          f"after {load_after[0]:.2f} on {os.cpu_count()} cores (shared machine: noisy figures); "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'PASSIVE')}")
     first = runs[0]
     if "voxels" in first:
         print(f"voxels {first['voxels']}, sites per encoder level {first['sites_per_level']}, "
               f"BEV sites {first['bev_sites']}")
     print(f"{'backend':<16}{'threads':>8}{'forward ms':>12}{'fwd+bwd ms':>12}{'peak RSS MB':>13}")
     figures: dict = {"voxels": first.get("voxels"), "load_avg_before": round(load[0], 2),
-                     "load_avg_after": round(load_after[0], 2)}
+                     "load_avg_after": round(load_after[0], 2),
+                     "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
     for r in runs:
         name = "parta2.sparse" if r["backend"] == "torch" else "spconv (CPU)"
         tag = f"{'parta2' if r['backend'] == 'torch' else 'spconv'} {r['threads']}T"

@@ -49,9 +49,13 @@ class DemoPlan:
 
 FULL = DemoPlan(frames=64, val_fraction=0.25, config="parta2_anchor_synth_small.yaml",
                 overrides=["train.epochs=10", "train.eval_every=5"])
-FAST = DemoPlan(frames=6, val_fraction=0.34, config="parta2_anchor_synth_small.yaml",
-                overrides=["train.epochs=1", "train.eval_every=0", "train.batch_size=1"],
-                pictures=2)
+FAST = DemoPlan(frames=4, val_fraction=0.5, config="parta2_anchor_synth_small.yaml",
+                overrides=["train.epochs=1", "train.eval_split=", "train.batch_size=1",
+                           "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]",
+                           "data.max_voxels_train=3000", "data.max_voxels_test=6000",
+                           "model.proposal.train.post_max=64", "model.roi_head.roi_per_image=16",
+                           "model.proposal.test.post_max=16"],
+                pictures=1)
 
 
 def _config_path(name: str) -> Path:

@@ -5,7 +5,8 @@
 * ``{"kind": "train", "epoch": e, "step": s, "lr": ..., "loss": {"total": ..,
   "seg": .., ...}, "grad_norm": .., "sec_per_step": .., "time": unix}`` every
   ``train.log_every`` steps (``epoch`` is 0-based, ``step`` the global step
-  after the update);
+  after the update, ``sec_per_step`` the wall time per step since the previous
+  record, an evaluation in between included);
 * ``{"kind": "eval", "epoch": e, "step": s, "metrics": {flat name: value}}``
   after each evaluation (names like ``Car/AP_R40/3d/moderate``).
 

@@ -455,7 +455,7 @@ class _Trainer:
         bar = tqdm(total=self.total_steps, initial=step, disable=not self.show_bar,
                    dynamic_ncols=True, unit="step", smoothing=0.1)
         self.nonfinite, self.stop_all, self.is_best = 0, False, False
-        self.tick = time.perf_counter()
+        self.tick, self.tick_step = time.perf_counter(), step
         stopped = False
         with self.stop.installed():
             while epoch < tcfg.epochs and not stopped:
@@ -522,15 +522,15 @@ class _Trainer:
         vals = D.all_reduce_mean(torch.tensor([floats[k] for k in names], dtype=torch.float64,
                                               device=self.device), self.dist).tolist()
         floats = dict(zip(names, vals))
-        now, tick = time.perf_counter(), self.tick
-        self.tick = now
+        now, tick, steps = time.perf_counter(), self.tick, max(step - self.tick_step, 1)
+        self.tick, self.tick_step = now, step
         lr = self.optimizer.param_groups[0]["lr"]
         if self.dist.is_main:
             bar.set_postfix({k: f"{v:.3g}" for k, v in floats.items()} | {"lr": f"{lr:.2e}"},
                             refresh=False)
             self.log.record({"kind": "train", "epoch": epoch, "step": step, "lr": lr,
                              "loss": floats, "grad_norm": grad_norm,
-                             "sec_per_step": (now - tick) / self.tcfg.log_every})
+                             "sec_per_step": (now - tick) / steps})
 
 
 def train(

@@ -3,14 +3,20 @@
 Shapes: N input rows, M output rows, Cin / Cout channels, K kernel offsets,
 P rulebook pairs (see :mod:`parta2.sparse.rulebook`).
 
-Forward, per group of rulebook pairs (a few offsets, <= 4 MB of rows): gather the
-input rows (``index_select``), one ``bmm`` over the group's ``chunk``-row blocks
-with each block's ``W[k]`` (Cin, Cout) -- one call instead of one ``mm`` per
-offset, which matters when torch runs several threads -- then scatter-add into
-the output rows as ``out.addmm_(S, y)`` with a cached 0/1 sparse CSR matrix ``S``
-(targets x pairs); the submanifold centre offset is one dense ``x @ W[centre]``. Backward runs the same pairs the other way for the input
-gradient, and reduces the weight gradient over fixed ``chunk``-row blocks with
-one ``bmm`` per group followed by an in-order ``index_add_``.
+Forward, per group of rulebook pairs (whole offsets, <= 4 MB of rows):
+
+1. gather the pairs' input rows (``index_select``);
+2. one ``bmm`` over the group's ``chunk``-row blocks, each with its offset's
+   ``W[k]`` (Cin, Cout) -- one call instead of one ``mm`` per offset, which
+   matters when torch runs several threads;
+3. scatter-add into the output rows as ``out.addmm_(S, y)`` with a cached 0/1
+   sparse CSR matrix ``S`` (targets x pairs).
+
+The submanifold centre offset is one dense ``x @ W[centre]``. Backward runs the
+pairs the other way for the input gradient (for odd submanifold kernels on the
+forward's own pairs with mirrored weights, so no second set of scatter
+matrices) and reduces the weight gradient over the fixed ``chunk``-row blocks
+with one ``bmm`` per group followed by an in-order ``index_add_``.
 
 Determinism (CPU): every GEMM reduces over at most ``MAX_REDUCTION`` (<= 256)
 elements, which MKL never splits across threads; the CSR scatter sums each target
@@ -36,6 +42,7 @@ MAX_REDUCTION = 256
 # mmap threshold, above which each allocation is fresh pages (the page faults cost more than
 # the gather itself).
 GROUP_ELEMENTS = 1 << 20
+_PER_OFFSET_MM = False
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -119,11 +126,16 @@ class _SparseConvFunction(torch.autograd.Function):
             scatter = rb.scatter_matrices(max_rows, "out", dtype)
             rows_in = rb.in_rows
             ch = rb.chunk
-            for (start, stop, _), s_out in zip(rb.groups(max_rows), scatter):
+            for (start, stop, segs), s_out in zip(rb.groups(max_rows), scatter):
                 nc = (stop - start) // ch
-                xg = x.index_select(0, rows_in[start:stop]).view(nc, ch, cin)
-                wc = w.index_select(0, rb.chunk_offsets[start // ch:stop // ch])  # (nc, Cin, Cout)
-                yg = _bmm(xg, wc).view(stop - start, cout)  # one GEMM per chunk, one call
+                xg = x.index_select(0, rows_in[start:stop])
+                if _PER_OFFSET_MM:
+                    yg = x.new_empty(stop - start, cout)
+                    for k, a, b in segs:
+                        _mm(xg[a:b], w[k], yg[a:b])
+                else:
+                    wc = w.index_select(0, rb.chunk_offsets[start // ch:stop // ch])
+                    yg = _bmm(xg.view(nc, ch, cin), wc).view(stop - start, cout)
                 out.addmm_(s_out, yg)  # out[out_rows] += yg, padding pairs left out
         ctx.rulebook = rb
         ctx.has_bias = bias is not None
@@ -155,20 +167,33 @@ class _SparseConvFunction(torch.autograd.Function):
                 dw[rb.identity_offset] += tn_mm_det(x, g, rb.chunk).view(-1)
         if rb.num_pairs and (need_x or need_w):
             max_rows = _group_rows(rb, max(cin, cout))
-            scatter = rb.scatter_matrices(max_rows, "in", dtype) if need_x else None
             pads = rb.padding_positions(max_rows) if need_w else None
-            rows_in, rows_out = rb.in_rows, rb.out_rows
             ch = rb.chunk
-            for i, (start, stop, _) in enumerate(rb.groups(max_rows)):
+            if rb.symmetric:
+                # Offset k's pairs reversed are offset K-1-k's (odd submanifold kernels): the
+                # transposed problem runs on the forward's own pairs and scatter matrices, with
+                # the mirrored weights -- no input-side scatter matrices to build.
+                rows_g, rows_x, side = rb.in_rows, rb.out_rows, "out"
+            else:
+                rows_g, rows_x, side = rb.out_rows, rb.in_rows, "in"
+            scatter = rb.scatter_matrices(max_rows, side, dtype) if need_x else None
+            for i, (start, stop, segs) in enumerate(rb.groups(max_rows)):
                 c0, c1 = start // ch, stop // ch
                 offs = rb.chunk_offsets[c0:c1]
-                gg = g.index_select(0, rows_out[start:stop])  # (rows, Cout)
+                if rb.symmetric:
+                    offs = (k_vol - 1) - offs
+                gg = g.index_select(0, rows_g[start:stop])  # (rows, Cout)
                 if need_x:
-                    dxg = _bmm(gg.view(c1 - c0, ch, cout), wt.index_select(0, offs))
-                    dx.addmm_(scatter[i], dxg.view(stop - start, cin))  # dx[in_rows] += dxg
+                    if _PER_OFFSET_MM:
+                        dxg = x.new_empty(stop - start, cin)
+                        for k, a, b in segs:
+                            _mm(gg[a:b], wt[k_vol - 1 - k if rb.symmetric else k], dxg[a:b])
+                    else:
+                        dxg = _bmm(gg.view(c1 - c0, ch, cout), wt.index_select(0, offs))
+                    dx.addmm_(scatter[i], dxg.view(stop - start, cin))  # dx[rows] += dxg
                 if need_w:
                     gg.index_fill_(0, pads[i], 0)  # padding pairs add nothing
-                    xg = x.index_select(0, rows_in[start:stop])
+                    xg = x.index_select(0, rows_x[start:stop])
                     part = _chunked_tn(xg, gg, ch)  # (nc, Cin, Cout)
                     dw.index_add_(0, offs, part.view(c1 - c0, -1))
         grad_x = dx.to(features.dtype) if need_x else None

@@ -75,6 +75,7 @@ class Rulebook:
         kernel_size: ``(kz, ky, kx)``.
         identity_offset: offset that maps every site to itself and is *not* listed (submanifold
             convolutions, N == M), or ``None``.
+        symmetric: offset k's pairs reversed are offset K-1-k's (odd submanifold kernels).
     """
 
     in_rows: torch.Tensor
@@ -87,6 +88,7 @@ class Rulebook:
     num_out: int
     kernel_size: tuple[int, int, int]
     identity_offset: int | None = None
+    symmetric: bool = False
     _groups: dict = field(default_factory=dict, repr=False)
     _tables: dict = field(default_factory=dict, repr=False)
     # Scatter matrices, shared with the transposed rulebook (``_flipped``: sides swapped).
@@ -333,7 +335,9 @@ def subm_rulebook(x: SparseTensor, kernel_size: tuple[int, int, int]) -> Ruleboo
         in_row, out_row = torch.cat([in_row, out_row]), torch.cat([out_row, in_row])
         counts = counts + counts
         offsets = offsets + [k_vol - 1 - k for k in offsets]
-    return _assemble(counts, in_row, out_row, offsets, n, n, kernel_size, centre)
+    rb = _assemble(counts, in_row, out_row, offsets, n, n, kernel_size, centre)
+    rb.symmetric = odd
+    return rb
 
 
 @functools.lru_cache(maxsize=32)

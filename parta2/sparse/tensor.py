@@ -55,7 +55,8 @@ class SparseTensor:
             raise TypeError(f"indices must be int32 or int64, got {indices.dtype}")
         shape = tuple(int(s) for s in spatial_shape)
         if len(shape) != 3 or min(shape) < 1:
-            raise ValueError(f"spatial_shape must be 3 positive ints (D, H, W), got {spatial_shape}")
+            raise ValueError(
+                f"spatial_shape must be 3 positive ints (D, H, W), got {spatial_shape}")
         self.features = features
         self.indices = indices
         self.spatial_shape = shape

@@ -22,15 +22,18 @@ TINY_BOXES = [car(5.0, 1.5, 0.3), person(9.0, -2.0, 1.0)]
 ROI_TERMS = {"roi_score", "roi_box", "roi_corner"}
 STAGE_ONE_TERMS = {"anchor": {"seg", "part", "rpn_cls", "rpn_box", "rpn_dir"},
                    "free": {"seg", "part", "point_box"}}
-#: keeps the tests CPU-sized: fewer sampled RoIs (the architecture is the paper's)
-FAST_ROI = {"roi_per_image": 32}
+#: keeps the tests CPU-sized: fewer sampled RoIs and (except where the paper's stage II
+#: is checked) one narrow shared FC instead of 512 x 3
+FAST_ROI = {"roi_per_image": 32, "shared_fc": [64]}
 
 
-def full_config(variant: str, roi: dict | None = None, **overrides) -> ModelConfig:
+def full_config(variant: str, roi: dict | None = None, paper_fc: bool = False,
+                **overrides) -> ModelConfig:
     """The small synthetic config's model section, both stages, with overrides."""
     raw = load_yaml(CONFIGS / f"parta2_{variant}_synth_small.yaml")["model"]
     raw.update(overrides)
-    raw["roi_head"] = {**raw.get("roi_head", {}), **FAST_ROI, **(roi or {})}
+    fast = {"roi_per_image": FAST_ROI["roi_per_image"]} if paper_fc else FAST_ROI
+    raw["roi_head"] = {**raw.get("roi_head", {}), **fast, **(roi or {})}
     return from_dict(ModelConfig, raw)
 
 
@@ -50,10 +53,12 @@ def train_step(model, batch) -> Losses:
 @pytest.mark.parametrize("variant", ["anchor", "free"])
 def test_train_and_eval_both_variants(variant):
     torch.manual_seed(0)
-    model = build_model(full_config(variant, roi={"score_threshold": 0.0}), CLASSES)
+    model = build_model(full_config(variant, roi={"score_threshold": 0.0}, paper_fc=True), CLASSES)
     assert isinstance(model.roi_head, RoIHead)
     assert isinstance(model.roi_head.aggregation, SparseAggregation)
     assert model.roi_head.aggregation.out_features == 256 * 7 ** 3
+    assert model.roi_head.shared_fc[0].weight.shape == (512, 256 * 7 ** 3)
+    assert len(model.roi_head.shared_fc) == 3 * 3 + 2  # (Linear, BN, ReLU) x 3 + 2 dropouts
     losses = train_step(model, tiny_batch(training=True))
     assert set(losses.terms()) == STAGE_ONE_TERMS[variant] | ROI_TERMS
     assert all(bool(torch.isfinite(v)) for v in losses.terms().values())

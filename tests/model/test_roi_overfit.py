@@ -49,12 +49,14 @@ def overfit_frame():
 def refinement_gain(model, batch, cars: torch.Tensor) -> tuple[float, float, int]:
     """(mean IoU of the candidates, of their refined boxes, count) on foreground candidates."""
     s1 = model.forward_stage_one(batch)
-    iou = iou_3d(s1.boxes, cars).max(dim=1).values if len(s1.boxes) else s1.scores[:0]
+    finite = torch.isfinite(s1.boxes).all(dim=1) & (s1.boxes[:, 3:6] > 0).all(dim=1)
+    boxes, scores, labels = s1.boxes[finite], s1.scores[finite], s1.labels[finite]
+    iou = iou_3d(boxes, cars).max(dim=1).values if len(boxes) else scores[:0]
     fg = torch.nonzero(iou >= 0.55).squeeze(1)
-    fg = fg[torch.argsort(s1.scores[fg], descending=True)[:256]]
+    fg = fg[torch.argsort(scores[fg], descending=True)[:256]]
     if fg.numel() == 0:
         return 0.0, 0.0, 0
-    rois, labels = s1.boxes[fg], s1.labels[fg]
+    rois, labels = boxes[fg], labels[fg]
     pred = model.roi_head.predict(s1.points, rois, labels, torch.zeros_like(labels), 1)
     refined = decode_refinement(pred.box_deltas, rois)
     ok = torch.isfinite(refined).all(dim=1)

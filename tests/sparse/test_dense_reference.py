@@ -11,6 +11,8 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from parta2.sparse import (
     SparseConv3d,
@@ -184,3 +186,34 @@ def test_gradcheck(sp, kind):
         return m(y.replace_feature(f)).features
 
     assert torch.autograd.gradcheck(fn, params, eps=1e-6, atol=1e-7, fast_mode=True)
+
+
+
+@settings(max_examples=12, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])  # `sp` is stateless
+@given(
+    shape=st.tuples(st.integers(2, 7), st.integers(2, 7), st.integers(2, 7)),
+    kernel=st.tuples(st.integers(1, 3), st.integers(1, 3), st.integers(1, 3)),
+    stride=st.tuples(st.integers(1, 3), st.integers(1, 3), st.integers(1, 3)),
+    pad_frac=st.floats(0, 1),
+    occupancy=st.floats(0.01, 0.9),
+    batch=st.integers(1, 2),
+    seed=st.integers(0, 10_000),
+)
+def test_sparse_conv_random_geometry(sp, shape, kernel, stride, pad_frac, occupancy, batch,
+                                     seed):
+    """Any kernel / stride / padding combination (kernel < stride too) matches F.conv3d."""
+    padding = tuple(int(pad_frac * (k - 1) + 0.5) if k > 1 else 0 for k in kernel)
+    padding = tuple(min(p, k // 2) for p, k in zip(padding, kernel))
+    if any(s + 2 * p < k for s, p, k in zip(shape, padding, kernel)):
+        return  # no output
+    x = sp.random_sparse(shape, batch, occupancy, 2, seed=seed)
+    conv = SparseConv3d(2, 3, kernel, stride, padding, indice_key="r").double()
+    out = conv(x)
+    ref = F.conv3d(x.dense(), sp.conv3d_weight(conv.weight), stride=stride, padding=padding)
+    torch.testing.assert_close(out.indices.long(), sp.dense_active_sites(x, kernel, stride,
+                                                                          padding), rtol=0, atol=0)
+    torch.testing.assert_close(out.features, sp.site_values(ref, out.indices), rtol=1e-10,
+                               atol=1e-10)
+    back = SparseInverseConv3d(3, 2, kernel, indice_key="r").double()(out)
+    assert back.indices is x.indices and back.features.shape == (x.features.shape[0], 2)
