@@ -19,7 +19,9 @@ more slowly than the point count, and the configs cap it at ``max_voxels_test`` 
 Models. ``configs/parta2_anchor_kitti.yaml`` and ``configs/parta2_free_kitti.yaml``
 (the paper's full grid 1408 × 1600 × 40), random weights (seed 0), eval mode;
 ``Detector.detect`` timed end to end (range crop, voxelisation, stage I, the test
-proposal layer — 100 RoIs — and stage II). Generated boxes are counted at the input of
+proposal layer — 100 RoIs — and stage II): wall time and the process's CPU time
+(``time.process_time``, all threads; far less sensitive than wall time to other jobs
+sharing the machine, so ``scaling_time.png`` plots it, wall time dashed). Generated boxes are counted at the input of
 the proposal layer (every anchor, or every point). Proposal-head parameters: anchor =
 BEV encoder + 2D RPN + anchor head; free = the per-point box head (``free_head``) +
 the segmentation/part head (which picks each point's class), so the class-dependent
@@ -33,9 +35,10 @@ reset by writing 5 to ``/proc/self/clear_refs`` after the model is built; if the
 refuses, it is the peak since start minus that RSS, and the result says so). CPU RSS
 is not the paper's GPU memory; the comparison is in the trend.
 
-Repeats: one warm-up pass, then 2 timed passes (1 at 240k points) — the median is
-reported; the whole script takes about 5-10 minutes on the 2-core reference machine
-(figures measured while other jobs share it are noisy).
+Repeats: a warm-up pass on a 5k-point subsample (first-call costs), then one timed
+pass per configuration (``--repeat N``: the median of N) — a full-grid forward takes
+tens of seconds on the 2-core reference machine, so the script takes about 10
+minutes with one; figures measured while other jobs share the machine are noisy.
 
 Writes ``benchmarks/scaling_time.png`` and ``benchmarks/scaling_memory.png`` (matplotlib
 Agg). Usage: ``python benchmarks/bench_scaling.py [--sizes 30000,60000] [--repeat 2]``.
@@ -58,6 +61,7 @@ CONFIGS = {"anchor": ROOT / "configs" / "parta2_anchor_kitti.yaml",
 SIZES = (30_000, 60_000, 120_000, 240_000)
 CLASS_SWEEP_POINTS = 60_000
 JITTER_M = 0.03
+WARMUP_POINTS = 5_000
 #: the paper's Table 9: parameters of the proposal head and generated boxes, per class count
 PAPER = {"free": {1: (1_775_269, "~16k"), 3: (1_775_527, "~16k")},
          "anchor": {1: (4_648_588, "70.4k"), 3: (4_662_952, "211.2k")}}
@@ -74,15 +78,22 @@ def _status_kb(field: str) -> int | None:
     return None
 
 
-def make_points(n: int, seed: int = 0):
-    """(n, 4) float32 points: the simulated frame's in-range points, subsampled or jittered."""
+def base_points(seed: int = 0):
+    """(N, 4) float32: the simulated frame's points inside the KITTI range (~61k)."""
     import numpy as np
 
     from parta2.data.synthetic import simulate_frame
 
     pts = np.asarray(simulate_frame(seed=seed).points, dtype=np.float32)
     keep = (pts[:, 0] >= 0) & (pts[:, 0] < 70.4) & (np.abs(pts[:, 1]) < 40)
-    pts = pts[keep]
+    return pts[keep]
+
+
+def make_points(n: int, seed: int = 0, base=None):
+    """(n, 4) float32 points: ``base`` (default :func:`base_points`) subsampled or jittered."""
+    import numpy as np
+
+    pts = base_points(seed) if base is None else base
     rng = np.random.default_rng(seed)
     if n <= len(pts):
         return pts[rng.choice(len(pts), n, replace=False)]
@@ -100,8 +111,10 @@ def _proposal_head_params(model) -> int:
     return sum(p.numel() for m in parts for p in m.parameters())
 
 
-def child(variant: str, num_points: int, classes: int, repeat: int) -> dict:
+def child(variant: str, num_points: int, classes: int, repeat: int,
+          base_file: str | None = None) -> dict:
     """One configuration (run in a fresh process); returns its measurements."""
+    import numpy as np
     import torch
 
     from parta2.engine.config import load_config
@@ -113,7 +126,7 @@ def child(variant: str, num_points: int, classes: int, repeat: int) -> dict:
     torch.manual_seed(0)
     model = build_model(cfg.model, cfg.class_names).eval()
     det = Detector(model, cfg, device=torch.device("cpu"))
-    points = make_points(num_points)
+    points = make_points(num_points, base=np.load(base_file) if base_file else None)
     counts: dict[str, int] = {}
 
     def count_boxes(mod, args):
@@ -132,16 +145,19 @@ def child(variant: str, num_points: int, classes: int, repeat: int) -> dict:
         hwm_reset = False
     times = []
     with torch.no_grad():
-        for i in range(1 + repeat):
-            t0 = time.perf_counter()
+        det.detect(points[:: max(len(points) // WARMUP_POINTS, 1)])  # warm-up, small cloud
+        cpu = []
+        for _ in range(repeat):
+            t0, c0 = time.perf_counter(), time.process_time()
             out = det.detect(points)
-            if i > 0:
-                times.append(time.perf_counter() - t0)
+            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
     peak = _status_kb("VmHWM")
     return {
         "variant": variant, "points": num_points, "classes": classes,
         "voxels": counts.get("voxels"), "generated_boxes": counts.get("boxes"),
         "detections": len(out), "seconds": statistics.median(times), "times": times,
+        "cpu_seconds": statistics.median(cpu),
         "peak_rss_mb": peak / 1024, "inference_rss_mb": (peak - rss_before) / 1024,
         "hwm_reset": hwm_reset, "threads": torch.get_num_threads(),
         "proposal_head_params": _proposal_head_params(model),
@@ -152,12 +168,24 @@ def child(variant: str, num_points: int, classes: int, repeat: int) -> dict:
 # --------------------------------------------------------------------------- the parent
 
 
-def run_config(variant: str, num_points: int, classes: int, repeat: int) -> dict:
+def _one(v: str, n: int, c: int, repeat: int, base_file: str) -> dict:
+    r = run_config(v, n, c, repeat, base_file)
+    print(f"{v:6s} {c} cls {n // 1000:4d}k pts: {r['voxels']:6d} voxels, "
+          f"{r['generated_boxes']:7d} boxes, {r['seconds']:6.2f} s ({r['cpu_seconds']:6.2f} s CPU), "
+          f"peak RSS "
+          f"{r['peak_rss_mb']:7.0f} MB (forward +{r['inference_rss_mb']:.0f} MB), "
+          f"proposal head {r['proposal_head_params']} params", flush=True)
+    return r
+
+
+def run_config(variant: str, num_points: int, classes: int, repeat: int,
+               base_file: str) -> dict:
     code = ("import json, sys; sys.path.insert(0, sys.argv[1]); import bench_scaling as b; "
             "print('RESULT ' + json.dumps(b.child(sys.argv[2], int(sys.argv[3]), "
-            "int(sys.argv[4]), int(sys.argv[5]))))")
+            "int(sys.argv[4]), int(sys.argv[5]), sys.argv[6])))")
     proc = subprocess.run([sys.executable, "-c", code, str(HERE), variant, str(num_points),
-                           str(classes), str(repeat)], capture_output=True, text=True, cwd=ROOT)
+                           str(classes), str(repeat), base_file], capture_output=True, text=True,
+                          cwd=ROOT)
     for line in proc.stdout.splitlines():
         if line.startswith("RESULT "):
             return json.loads(line[7:])
@@ -172,7 +200,7 @@ def plot(results: list[dict], out_dir: Path) -> list[Path]:
 
     written = []
     colours = {"anchor": "tab:red", "free": "tab:blue"}
-    for key, ylabel, name in (("seconds", "inference time per frame (s, median)",
+    for key, ylabel, name in (("cpu_seconds", "CPU time per frame (s, all threads)",
                                "scaling_time.png"),
                               ("peak_rss_mb", "peak RSS of the process (MB, VmHWM)",
                                "scaling_memory.png")):
@@ -185,9 +213,10 @@ def plot(results: list[dict], out_dir: Path) -> list[Path]:
                 continue
             ax.plot([r["points"] / 1000 for r in rs], [r[key] for r in rs], "o-",
                     color=colours[v], label=f"Part-A2-{v} (3 classes)")
-            if key == "peak_rss_mb":
-                ax.plot([r["points"] / 1000 for r in rs], [r["inference_rss_mb"] for r in rs],
-                        "s--", color=colours[v], alpha=0.6, label=f"{v}: forward increment")
+            second = {"peak_rss_mb": ("inference_rss_mb", "forward increment"),
+                      "cpu_seconds": ("seconds", "wall time (shared machine)")}[key]
+            ax.plot([r["points"] / 1000 for r in rs], [r[second[0]] for r in rs],
+                    "s--", color=colours[v], alpha=0.6, label=f"{v}: {second[1]}")
             for r in rs:
                 ax.annotate(f"{r['voxels'] // 1000}k vox", (r["points"] / 1000, r[key]),
                             fontsize=7, xytext=(3, 4), textcoords="offset points")
@@ -219,21 +248,24 @@ def plot(results: list[dict], out_dir: Path) -> list[Path]:
     return written
 
 
-def main(sizes: tuple[int, ...] = SIZES, repeat: int = 2, out_dir: Path = HERE) -> dict:
+def main(sizes: tuple[int, ...] = SIZES, repeat: int = 1, out_dir: Path = HERE) -> dict:
     """Run the sweeps, print a table, draw the PNGs; returns figure name -> value."""
+    import tempfile
+
+    import numpy as np
+
     plan = [(v, n, 3) for n in sizes for v in ("anchor", "free")]
     if CLASS_SWEEP_POINTS in sizes:
         plan += [(v, CLASS_SWEEP_POINTS, 1) for v in ("anchor", "free")]
     results = []
     t0 = time.perf_counter()
-    for v, n, c in plan:
-        r = run_config(v, n, c, repeat if n < 200_000 else max(repeat - 1, 1))
-        results.append(r)
-        print(f"{v:6s} {c} cls {n // 1000:4d}k pts: {r['voxels']:6d} voxels, "
-              f"{r['generated_boxes']:7d} boxes, {r['seconds']:7.2f} s, peak RSS "
-              f"{r['peak_rss_mb']:7.0f} MB (forward +{r['inference_rss_mb']:.0f} MB), "
-              f"proposal head {r['proposal_head_params']} params", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        base_file = str(Path(tmp) / "base.npy")
+        np.save(base_file, base_points())
+        for v, n, c in plan:
+            results.append(_one(v, n, c, repeat, base_file))
     pngs = plot(results, out_dir)
+
     print(f"wrote {', '.join(str(p) for p in pngs)} ({time.perf_counter() - t0:.0f} s)")
     out: dict = {"memory measure": "VmHWM of a fresh subprocess"
                  + ("" if all(r["hwm_reset"] for r in results) else " (HWM reset refused)"),
@@ -241,6 +273,7 @@ def main(sizes: tuple[int, ...] = SIZES, repeat: int = 2, out_dir: Path = HERE) 
     for r in results:
         tag = f"{r['variant']} {r['classes']}cls {r['points'] // 1000}k"
         out[f"{tag} time s"] = r["seconds"]
+        out[f"{tag} CPU s"] = r["cpu_seconds"]
         out[f"{tag} peak RSS MB"] = r["peak_rss_mb"]
         out[f"{tag} forward RSS MB"] = r["inference_rss_mb"]
         out[f"{tag} voxels"] = r["voxels"]
@@ -258,7 +291,7 @@ def main(sizes: tuple[int, ...] = SIZES, repeat: int = 2, out_dir: Path = HERE) 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default=",".join(str(s) for s in SIZES))
-    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=1)
     a = ap.parse_args()
     res = main(tuple(int(s) for s in a.sizes.split(",")), a.repeat)
     print(json.dumps(res, indent=1))

@@ -55,6 +55,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torch import nn
+
 from parta2.config import apply_overrides, load_yaml
 from parta2.errors import ConfigError, Parta2Error
 
@@ -262,6 +264,24 @@ def _done_steps(run_dir: Path) -> int:
     return int((load_checkpoint(last, map_location="cpu").get("progress") or {}).get("step", 0))
 
 
+class _DropEmptyPartLocs(nn.Module):
+    """Eval wrapper: a model without part supervision returns (P, 0) part locations, which
+    the part-error accumulator of ``engine.evaluate`` cannot take; they become None (no
+    part error) — the same model outputs otherwise."""
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch):
+        dets = self.model(batch)
+        for det in dets:
+            locs = getattr(det, "point_part_locs", None)
+            if locs is not None and locs.shape[-1] == 0:
+                det.point_part_locs = None
+        return dets
+
+
 def run_setting(setting: Setting, cfg, data_root: Path, run_dir: Path, budget: int, *,
                 device: str | None = None, components=None, progress: bool = True) -> dict:
     """Train ``setting`` for ``budget`` steps (resuming a partial run) and evaluate it on val."""
@@ -292,21 +312,23 @@ def run_setting(setting: Setting, cfg, data_root: Path, run_dir: Path, budget: i
     if steps < budget:  # Ctrl-C / SIGTERM: train() wrote last.pt and returned early
         raise Parta2Error(f"{setting.name}: training stopped at step {steps} of {budget}; "
                           "run the same command again to resume")
-    t_train = time.perf_counter() - t0
+    t_train: float | None = time.perf_counter() - t0
     if old.get("config") == cfg_dict and old.get("steps") == done:  # extends a smaller budget
         t_train += float(old.get("train_seconds") or 0.0)
+    elif done == budget:  # trained by an earlier call that did not finish its evaluation
+        t_train = None
     model, run_cfg = model_from_checkpoint(run_dir / "checkpoints" / "last.pt", device=device,
                                            build_model=comps.build_model)
     val = comps.build_dataset(run_cfg, data_root, "val", False)
     t1 = time.perf_counter()
-    result = evaluate_model(model, run_cfg, val, out_dir=run_dir / "eval",
+    result = evaluate_model(_DropEmptyPartLocs(model), run_cfg, val, out_dir=run_dir / "eval",
                             make_loader=comps.make_loader, batch_size=run_cfg.train.batch_size,
                             num_workers=run_cfg.train.num_workers, progress=progress)
     record = {
         "name": setting.name, "description": setting.description,
         "overrides": list(setting.overrides), "variant": setting.variant,
         "budget": budget, "steps": steps, "train_seconds": t_train,
-        "seconds_per_step": t_train / steps if done == 0 or old.get("steps") == done else None,
+        "seconds_per_step": t_train / steps if t_train is not None else None,
         "eval_seconds": time.perf_counter() - t1, "val_frames": result.get("num_frames"),
         "seconds_per_frame": result.get("seconds_per_frame"),
         "num_parameters": sum(p.numel() for p in model.parameters()),
@@ -346,7 +368,7 @@ def run_ablation(data_root: str | Path, out_dir: str | Path, *, budget: int = 60
         if progress:
             ap = rec["flat"].get(f"{CAR}/AP_R40/3d/moderate")
             print(f"[{i}/{len(chosen)}] {s.name}: Car 3D AP R40 moderate "
-                  f"{_f(ap)}, {rec['train_seconds']:.0f} s training", flush=True)
+                  f"{_f(ap)}, {_f(rec['train_seconds'])} s training", flush=True)
         meta["finished"] = i == len(chosen)
         result = write_outputs(out_dir, meta, _with_others(records, out_dir, budget,
                                                            base_config, overrides, n_train))

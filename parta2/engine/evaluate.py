@@ -233,8 +233,9 @@ def _add_stage_one(recall: dict, part: dict, frame, det: Detections) -> None:
         if det.proposals is not None:
             moderate = mask & (diff >= 0) & (diff <= 1)
             recall[cls].add(det.proposals, boxes[moderate], scores=det.proposal_scores)
-        if det.point_part_locs is not None and det.point_coords is not None:
-            part[cls].add(det.point_coords, det.point_part_locs, boxes[mask], diff[mask])
+        locs = det.point_part_locs  # (P, 3); a model without part supervision may give (P, 0)
+        if locs is not None and det.point_coords is not None and locs.shape[-1] == 3:
+            part[cls].add(det.point_coords, locs, boxes[mask], diff[mask])
 
 
 def _write_outputs(result: dict, out_dir: Path) -> None:

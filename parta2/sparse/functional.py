@@ -42,7 +42,6 @@ MAX_REDUCTION = 256
 # mmap threshold, above which each allocation is fresh pages (the page faults cost more than
 # the gather itself).
 GROUP_ELEMENTS = 1 << 20
-_PER_OFFSET_MM = False
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -126,16 +125,11 @@ class _SparseConvFunction(torch.autograd.Function):
             scatter = rb.scatter_matrices(max_rows, "out", dtype)
             rows_in = rb.in_rows
             ch = rb.chunk
-            for (start, stop, segs), s_out in zip(rb.groups(max_rows), scatter):
+            for (start, stop, _), s_out in zip(rb.groups(max_rows), scatter):
                 nc = (stop - start) // ch
                 xg = x.index_select(0, rows_in[start:stop])
-                if _PER_OFFSET_MM:
-                    yg = x.new_empty(stop - start, cout)
-                    for k, a, b in segs:
-                        _mm(xg[a:b], w[k], yg[a:b])
-                else:
-                    wc = w.index_select(0, rb.chunk_offsets[start // ch:stop // ch])
-                    yg = _bmm(xg.view(nc, ch, cin), wc).view(stop - start, cout)
+                wc = w.index_select(0, rb.chunk_offsets[start // ch:stop // ch])  # (nc,Cin,Cout)
+                yg = _bmm(xg.view(nc, ch, cin), wc).view(stop - start, cout)
                 out.addmm_(s_out, yg)  # out[out_rows] += yg, padding pairs left out
         ctx.rulebook = rb
         ctx.has_bias = bias is not None
@@ -177,19 +171,14 @@ class _SparseConvFunction(torch.autograd.Function):
             else:
                 rows_g, rows_x, side = rb.out_rows, rb.in_rows, "in"
             scatter = rb.scatter_matrices(max_rows, side, dtype) if need_x else None
-            for i, (start, stop, segs) in enumerate(rb.groups(max_rows)):
+            for i, (start, stop, _) in enumerate(rb.groups(max_rows)):
                 c0, c1 = start // ch, stop // ch
                 offs = rb.chunk_offsets[c0:c1]
                 if rb.symmetric:
                     offs = (k_vol - 1) - offs
                 gg = g.index_select(0, rows_g[start:stop])  # (rows, Cout)
                 if need_x:
-                    if _PER_OFFSET_MM:
-                        dxg = x.new_empty(stop - start, cin)
-                        for k, a, b in segs:
-                            _mm(gg[a:b], wt[k_vol - 1 - k if rb.symmetric else k], dxg[a:b])
-                    else:
-                        dxg = _bmm(gg.view(c1 - c0, ch, cout), wt.index_select(0, offs))
+                    dxg = _bmm(gg.view(c1 - c0, ch, cout), wt.index_select(0, offs))
                     dx.addmm_(scatter[i], dxg.view(stop - start, cin))  # dx[rows] += dxg
                 if need_w:
                     gg.index_fill_(0, pads[i], 0)  # padding pairs add nothing

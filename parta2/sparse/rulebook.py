@@ -235,7 +235,7 @@ def _assemble(counts: list[int], rows_in: torch.Tensor, rows_out: torch.Tensor,
                         kernel_size, identity_offset)
     zeros = torch.zeros(chunk, dtype=torch.int32, device=device)
     ins, outs = [], []
-    for a, b, (c, extra) in zip(parts_in, parts_out, parts_pad):
+    for a, b, (_, extra) in zip(parts_in, parts_out, parts_pad):
         ins += [a.int(), zeros[:extra]] if extra else [a.int()]
         outs += [b.int(), zeros[:extra]] if extra else [b.int()]
     lengths = torch.tensor([v for c, extra in parts_pad for v in (c, extra)], device=device)

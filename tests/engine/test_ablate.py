@@ -23,6 +23,7 @@ TINY = [
     "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]", "data.max_voxels_train=2000",
     "data.max_voxels_test=3000", "train.batch_size=1", "train.plot=false",
     "model.roi_head.roi_per_image=16", "model.proposal.test.post_max=20",
+    "model.roi_head.pool_size=[6,6,6]", "model.roi_head.shared_fc=[64,64]",  # small checkpoints
 ]
 
 

@@ -1,28 +1,35 @@
-"""parta2 demo --fast: the whole loop (synth -> prepare -> train -> evaluate -> pictures)."""
+"""parta2 demo --fast: the whole loop (synth -> prepare -> train -> evaluate -> pictures).
+
+The model is the toy stand-in (tests/engine/engine_toy.py) so that the wiring is
+tested in seconds; the real Part-A2 goes through the same train/evaluate/detect
+code in test_resume_real_model.py and in ``make demo``.
+"""
 
 from __future__ import annotations
 
 import json
 
 import pytest
+from engine_toy import ToyModel
 
+import parta2.engine.train as engine_train
 from parta2.engine.demo import run_demo
 from parta2.errors import Parta2Error
 
 
-@pytest.mark.slow
-def test_fast_demo_end_to_end(tmp_path, capsys):
+def test_fast_demo_end_to_end(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(engine_train, "_build_model", lambda cfg: ToyModel())
     out = tmp_path / "demo"
     assert run_demo(out, fast=True) == 0
     text = capsys.readouterr().out
-    assert "Car 3D AP (R40, moderate)" in text
+    assert "Car 3D AP (R40, moderate)" in text and str(out / "kitti_table.txt") in text
     for name in ("kitti_table.txt", "summary.txt", "run/checkpoints/last.pt", "run/loss.png",
-                 "eval/metrics.json"):
-        assert (out / name).is_file(), name
+                 "eval/metrics.json", "data/gt_database"):
+        assert (out / name).exists(), name
     metrics = json.loads((out / "eval" / "metrics.json").read_text())
-    assert "Car/AP_R40/3d/moderate" in metrics["flat"] and metrics["recall"]
+    assert "Car/AP_R40/3d/moderate" in metrics["flat"]
+    assert len(list((out / "eval" / "data").glob("*.txt"))) == metrics["num_frames"] == 2
     assert list((out / "pictures").glob("*_bev.png"))
-    assert len(list((out / "eval" / "data").glob("*.txt"))) == metrics["num_frames"]
 
 
 def test_demo_refuses_a_foreign_folder(tmp_path):

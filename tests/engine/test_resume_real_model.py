@@ -14,8 +14,9 @@ from parta2.engine.config import load_config
 from parta2.engine.train import train
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "parta2_anchor_synth_small.yaml"
-SMALL = [
-    "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]", "data.max_voxels_train=3000",
+SMALL = [  # a smaller grid and stage-II sample: a real step takes seconds on the CPU
+    "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]", "data.max_voxels_train=2000",
+    "model.proposal.train.post_max=64", "model.roi_head.roi_per_image=16",
     "train.epochs=1", "train.batch_size=1", "train.eval_split=", "train.num_workers=0",
     "train.log_every=1", "train.plot=false",
 ]

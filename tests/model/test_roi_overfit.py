@@ -105,4 +105,5 @@ def test_detector_overfits_one_frame(variant):
         ok = bool((best >= 0.7).all()) and n > 0 and after > before
         if ok:
             break
+    print(f"{variant}: {history}")  # shown with -s / on failure
     assert ok, f"(iter, loss, car IoUs, candidates' mean IoU, refined, count): {history}"

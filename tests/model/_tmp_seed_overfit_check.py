@@ -1,0 +1,109 @@
+"""Overfit: the whole detector (stage I + stage II) learns one synthetic frame.
+
+One frame of the synthetic LiDAR world (``simulate_frame`` seed 12, two cars),
+cropped to x [0, 19.2], y [-9.6, 9.6] m at 0.1 m voxels, its ground returns thinned
+to 10 % and the points of non-target objects (buildings, poles, ...) dropped, so
+that a step fits a CPU. The detector is the small synthetic config (paper
+architecture) with a CPU-sized stage-II *training*: 32 sampled RoIs per frame, the
+GT boxes added to the RoI set (``add_gt_rois``: positives from the first step), one
+shared FC of 256. It is trained end to end with Adam until, in eval mode,
+
+* every visible car (>= 50 points in its box) has a ``Car`` detection with 3D IoU >= 0.7,
+* and stage II improves the boxes: over the stage-I candidate boxes that are
+  foreground for a car (3D IoU >= 0.55; the best-scored 256), the mean IoU of the
+  stage-II refined boxes is higher than that of the candidates themselves,
+
+checked every few iterations, within a bounded number of iterations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from model_testkit import CLASSES, CONFIGS, data_config, simulated_frame
+
+from parta2.config import from_dict, load_yaml
+from parta2.data.pipeline import box_owner, collate
+from parta2.geometry import iou_3d
+from parta2.model.config import ModelConfig
+from parta2.model.parta2 import build_model
+from parta2.model.roi_coder import decode_refinement
+
+RANGE = (0.0, -9.6, -3.0, 19.2, 9.6, 1.0)
+MAX_ITERS = {"anchor": 110, "free": 90}
+MIN_ITERS = 20
+CHECK_EVERY = 5
+LR = 3e-3
+VISIBLE_POINTS = 50
+CPU_STAGE_TWO = {"roi_per_image": 32, "shared_fc": [256], "add_gt_rois": True}
+
+
+def overfit_frame():
+    frame = simulated_frame(seed=12, point_cloud_range=RANGE, ground_keep=0.1)
+    near = box_owner(frame.points, frame.gt_boxes + np.array([0, 0, 0, 1, 1, 1, 0], np.float32))
+    frame.points = frame.points[(near >= 0) | (frame.points[:, 2] < -1.5)]  # objects + ground
+    return frame
+
+
+def refinement_gain(model, batch, cars: torch.Tensor) -> tuple[float, float, int]:
+    """(mean IoU of the candidates, of their refined boxes, count) on foreground candidates."""
+    s1 = model.forward_stage_one(batch)
+    finite = torch.isfinite(s1.boxes).all(dim=1) & (s1.boxes[:, 3:6] > 0).all(dim=1)
+    boxes, scores, labels = s1.boxes[finite], s1.scores[finite], s1.labels[finite]
+    iou = iou_3d(boxes, cars).max(dim=1).values if len(boxes) else scores[:0]
+    fg = torch.nonzero(iou >= 0.55).squeeze(1)
+    fg = fg[torch.argsort(scores[fg], descending=True)[:256]]
+    if fg.numel() == 0:
+        return 0.0, 0.0, 0
+    rois, labels = boxes[fg], labels[fg]
+    pred = model.roi_head.predict(s1.points, rois, labels, torch.zeros_like(labels), 1)
+    refined = decode_refinement(pred.box_deltas, rois)
+    ok = torch.isfinite(refined).all(dim=1)
+    after = torch.zeros_like(iou[fg])
+    if bool(ok.any()):
+        after[ok] = iou_3d(refined[ok], cars).max(dim=1).values
+    return float(iou[fg].mean()), float(after.mean()), int(fg.numel())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["anchor", "free"])
+def test_detector_overfits_one_frame(variant):
+    torch.manual_seed(int(__import__("os").environ.get("OVSEED", "0")))
+    frame = overfit_frame()
+    cfg_data = data_config(RANGE)
+    train_batch = collate([frame], cfg_data, training=True)
+    eval_batch = collate([frame], cfg_data, training=False)
+    owner = box_owner(frame.points, frame.gt_boxes)
+    counts = np.bincount(owner[owner >= 0], minlength=len(frame.gt_boxes))
+    visible = (frame.gt_labels == 1) & (counts >= VISIBLE_POINTS)
+    assert int(visible.sum()) == 2
+    cars = torch.from_numpy(frame.gt_boxes[visible])
+
+    raw = load_yaml(CONFIGS / f"parta2_{variant}_synth_small.yaml")["model"]
+    raw["roi_head"] = {**raw.get("roi_head", {}), **CPU_STAGE_TWO}
+    model = build_model(from_dict(ModelConfig, raw), CLASSES)
+    opt = torch.optim.Adam(model.parameters(), lr=LR)
+    history, ok = [], False
+    for it in range(1, MAX_ITERS[variant] + 1):
+        model.train()
+        losses = model(train_batch)
+        opt.zero_grad()
+        losses.total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        if it < MIN_ITERS or it % CHECK_EVERY:
+            continue
+        model.eval()
+        with torch.no_grad():
+            det = model(eval_batch)[0]
+            boxes = det.boxes[det.labels == 1]
+            best = iou_3d(cars, boxes).max(dim=1).values if len(boxes) else torch.zeros(len(cars))
+            before, after, n = refinement_gain(model, eval_batch, cars)
+        history.append((it, round(float(losses.total.detach()), 2), best.numpy().round(2).tolist(),
+                        round(before, 3), round(after, 3), n))
+        ok = bool((best >= 0.7).all()) and n > 0 and after > before
+        if ok:
+            break
+    print(f"{variant}: {history}")  # shown with -s / on failure
+    assert ok, f"(iter, loss, car IoUs, candidates' mean IoU, refined, count): {history}"
