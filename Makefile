@@ -15,8 +15,10 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
+# Two pytest workers with one torch thread each keep both cores busy without
+# oversubscribing them (tests that need a thread count set it themselves).
 test: setup
-	OMP_NUM_THREADS=2 $(BIN)/python -m pytest -q
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -n 2 --durations=10
 
 demo: setup
 	$(BIN)/parta2 demo
