@@ -3,9 +3,8 @@
 1. ``OUT/data``: a synthetic KITTI-layout dataset (``parta2.data.synthetic``)
    and its GT-sampling database (``parta2.data.database``);
 2. ``OUT/run``: a small Part-A² (``configs/parta2_anchor_synth_small.yaml``
-   plus the budget overrides below) trained on its train split, evaluated on
-   its val split during training;
-3. ``OUT/eval``: ``best.pt`` evaluated on val — KITTI result files,
+   plus the budget overrides below) trained on its train split;
+3. ``OUT/eval``: ``last.pt`` evaluated on val — KITTI result files,
    ``kitti_table.txt``, ``metrics.json`` (AP, recall, part error);
 4. ``OUT/pictures``: BEV pictures and interactive HTML pages of a few val
    frames (``parta2 viz``: points coloured by predicted part location, GT
@@ -47,12 +46,18 @@ class DemoPlan:
     seed: int = 0
 
 
-FULL = DemoPlan(frames=64, val_fraction=0.25, config="parta2_anchor_synth_small.yaml",
-                overrides=["train.epochs=10", "train.eval_every=5"])
+# Budget knobs on top of the small synthetic config. Training does not evaluate on the
+# way (the demo evaluates last.pt once, afterwards); the per-step cost is cut with a
+# voxel cap, fewer stage-II RoIs and fewer pasted GT objects.
+_CHEAPER = ["train.eval_split=", "data.max_voxels_train=8000", "model.roi_head.roi_per_image=64",
+            "model.proposal.train.post_max=256",
+            "data.sampler.sample_groups={Car: 12, Pedestrian: 6, Cyclist: 6}"]
+FULL = DemoPlan(frames=32, val_fraction=0.25, config="parta2_anchor_synth_small.yaml",
+                overrides=["train.epochs=3", *_CHEAPER])
 FAST = DemoPlan(frames=4, val_fraction=0.5, config="parta2_anchor_synth_small.yaml",
-                overrides=["train.epochs=1", "train.eval_split=", "train.batch_size=1",
+                overrides=["train.epochs=1", "train.batch_size=1", *_CHEAPER,
                            "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]",
-                           "data.max_voxels_train=3000", "data.max_voxels_test=6000",
+                           "data.max_voxels_train=2000", "data.max_voxels_test=6000",
                            "model.proposal.train.post_max=64", "model.roi_head.roi_per_image=16",
                            "model.proposal.test.post_max=16"],
                 pictures=1)
@@ -116,7 +121,7 @@ def run_demo(out: Path, fast: bool = False) -> int:
     print(f"[2/4] training ({plan.config} {' '.join(plan.overrides)}) -> {out / 'run'}")
     result = train(cfg, data, out / "run")
     t_train = time.perf_counter() - t0 - t_data
-    checkpoint = result.best_checkpoint or result.last_checkpoint
+    checkpoint = result.last_checkpoint
 
     print(f"[3/4] evaluating {checkpoint.name} on val -> {out / 'eval'}")
     comps = default_components()

@@ -364,22 +364,22 @@ class _Trainer:
         if self.dist.is_main:
             from parta2.engine.evaluate import evaluate_model, flatten_metrics, select_metric
 
-            py_np = capture_rng_state()
-            with torch.random.fork_rng(devices=[self.device] if self.device.type == "cuda" else []):
-                dataset = self.components.build_dataset(self.cfg, self.data_root, split, False)
-                result = evaluate_model(
-                    unwrap_model(self.model), self.cfg, dataset,
-                    out_dir=self.run_dir / "eval" / f"epoch_{epoch + 1:03d}",
-                    device=self.device, make_loader=self.components.make_loader,
-                    batch_size=self.tcfg.batch_size, num_workers=self.tcfg.num_workers,
-                    progress=self.show_bar,
-                )
-            restore_rng_state(py_np)
+            rng = capture_rng_state()  # evaluation must not move the training streams
+            dataset = self.components.build_dataset(self.cfg, self.data_root, split, False)
+            result = evaluate_model(
+                unwrap_model(self.model), self.cfg, dataset,
+                out_dir=self.run_dir / "eval" / f"epoch_{epoch + 1:03d}",
+                device=self.device, make_loader=self.components.make_loader,
+                batch_size=self.tcfg.batch_size, num_workers=self.tcfg.num_workers,
+                progress=self.show_bar,
+            )
+            restore_rng_state(rng)
             self.model.train()
             self.metrics = flatten_metrics(result)
             self.log.record({"kind": "eval", "epoch": epoch, "step": step, "metrics": self.metrics})
             key, value = select_metric(self.metrics, self.tcfg.best_metric, self.cfg.class_names)
-            self.log.info(f"epoch {epoch + 1}: {key} = {value:.2f}")
+            self.log.info(f"epoch {epoch + 1}: {key} = "
+                          + (f"{value:.2f}" if value is not None else "n/a"))
             self.is_best = value is not None and math.isfinite(value) and (
                 self.best_value is None or value > self.best_value)
             if self.is_best:
@@ -404,7 +404,7 @@ class _Trainer:
             return iter(self.loader)
 
     def step(self, batch) -> tuple[bool, Any, float]:
-        """One optimisation step; returns (finite, loss floats or None, grad norm)."""
+        """One optimisation step; returns (finite, the ``Losses``, gradient norm)."""
         batch = batch.to(self.device)
         with self._autocast():
             losses = self.ddp(batch)

@@ -44,7 +44,9 @@ def test_every_setting_loads_and_builds(setting):
     from parta2.model import build_model
     from parta2.model.roi_head import FCAggregation
 
-    cfg = setting_config(setting, overrides=["data.classes=[Car]"])
+    # shared FC shrunk (the 256*7^3 -> 512 layer is 45M weights to initialise): the switches
+    # under test pick modules, not widths
+    cfg = setting_config(setting, overrides=["data.classes=[Car]", "model.roi_head.shared_fc=[64]"])
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # e.g. "roi_head not built": the setting would be wrong
         model = build_model(cfg.model, cfg.class_names)

@@ -51,3 +51,12 @@ def test_resume_twice_with_workers_and_onecycle(tmp_path):
     assert res.finished
     a, b = params_of(full.last_checkpoint), params_of(res.last_checkpoint)
     assert all(torch.equal(a[n], b[n]) for n in a)
+
+
+def test_evaluation_does_not_move_the_training_streams(tmp_path, uninterrupted):
+    """Evaluating every epoch (eval mode, its own loader) leaves training bit-identical."""
+    res = train(toy_config(["train.eval_split=val", "train.eval_every=1"]), tmp_path,
+                tmp_path / "run", components=toy_components(), progress=False)
+    assert (tmp_path / "run" / "eval" / "epoch_003").is_dir()
+    a, b = params_of(res.last_checkpoint), params_of(uninterrupted)
+    assert all(torch.equal(a[n], b[n]) for n in a)

@@ -14,9 +14,16 @@ shared FC of 256. It is trained end to end with Adam until, in eval mode,
   stage-II refined boxes is higher than that of the candidates themselves,
 
 checked every few iterations, within a bounded number of iterations.
+
+``test_stage_two_learns_to_refine_jittered_rois`` isolates stage II: on the same
+frame, with stage I frozen (untrained), it is trained on freshly jittered copies of
+the GT cars as RoIs and must improve the 3D IoU of a held-out jittered set — the
+pooled geometry, the canonical frame and the residual targets agree.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -25,10 +32,12 @@ from model_testkit import CLASSES, CONFIGS, data_config, simulated_frame
 
 from parta2.config import from_dict, load_yaml
 from parta2.data.pipeline import box_owner, collate
-from parta2.geometry import iou_3d
+from parta2.geometry import iou_3d, iou_3d_aligned
 from parta2.model.config import ModelConfig
 from parta2.model.parta2 import build_model
 from parta2.model.roi_coder import decode_refinement
+from parta2.model.roi_losses import roi_losses
+from parta2.model.roi_sampler import RoITargets
 
 RANGE = (0.0, -9.6, -3.0, 19.2, 9.6, 1.0)
 MAX_ITERS = {"anchor": 110, "free": 90}
@@ -107,3 +116,51 @@ def test_detector_overfits_one_frame(variant):
             break
     print(f"{variant}: {history}")  # shown with -s / on failure
     assert ok, f"(iter, loss, car IoUs, candidates' mean IoU, refined, count): {history}"
+
+
+def jittered(cars: torch.Tensor, per_car: int, seed: int) -> torch.Tensor:
+    """RoIs around the cars: centre N(0, (0.3, 0.2, 0.1) m), sizes x N(1, 0.08), heading N(0, 0.1)."""
+    g = torch.Generator().manual_seed(seed)
+    rois = cars.repeat_interleave(per_car, 0).clone()
+    rois[:, :3] += torch.randn(len(rois), 3, generator=g) * torch.tensor([0.3, 0.2, 0.1])
+    rois[:, 3:6] *= 1 + 0.08 * torch.randn(len(rois), 3, generator=g)
+    rois[:, 6] += 0.1 * torch.randn(len(rois), generator=g)
+    return rois
+
+
+def test_stage_two_learns_to_refine_jittered_rois():
+    torch.manual_seed(0)
+    frame = overfit_frame()
+    batch = collate([frame], data_config(RANGE), training=False)
+    cars = torch.from_numpy(frame.gt_boxes[frame.gt_labels == 1])
+    raw = load_yaml(CONFIGS / "parta2_anchor_synth_small.yaml")["model"]
+    raw["use_part_supervision"] = False  # pool canonical coordinates: geometry from the start
+    raw["roi_head"] = {**raw.get("roi_head", {}), "shared_fc": [256]}
+    model = build_model(from_dict(ModelConfig, raw), CLASSES).eval()
+    with torch.no_grad():
+        points = model.forward_stage_one(batch).points
+    points = dataclasses.replace(points, features=points.features.detach())
+    head = model.roi_head
+    opt = torch.optim.Adam(head.parameters(), lr=1e-3)
+    per_car = 16
+    gt = cars.repeat_interleave(per_car, 0)
+    n = len(gt)
+    labels, frame_idx = torch.ones(n, dtype=torch.int64), torch.zeros(n, dtype=torch.int64)
+    head.train()
+    for it in range(20):
+        rois = jittered(cars, per_car, seed=it)
+        iou = iou_3d_aligned(rois, gt)
+        targets = RoITargets(rois, labels, torch.ones(n), frame_idx, gt, iou,
+                             torch.ones(n, dtype=torch.bool), iou)
+        pred = head.predict(points, rois, labels, frame_idx, 1)
+        l_score, l_box, l_corner = roi_losses(pred.score_logits, pred.box_deltas, targets, head.cfg)
+        opt.zero_grad()
+        (l_score + l_box + l_corner).backward()
+        opt.step()
+    head.eval()
+    held_out = jittered(cars, per_car, seed=999)
+    with torch.no_grad():
+        pred = head.predict(points, held_out, labels, frame_idx, 1)
+    before = float(iou_3d_aligned(held_out, gt).mean())
+    after = float(iou_3d_aligned(decode_refinement(pred.box_deltas, held_out), gt).mean())
+    assert after > before + 0.03, (before, after)
