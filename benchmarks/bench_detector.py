@@ -175,16 +175,15 @@ def main(argv: list[str] | None = None) -> dict:
         eval_ds = KittiDataset(root, "train", cfg=cfg.data, training=False)
         train_ds = KittiDataset(root, "train", cfg=cfg.data, training=True)
         threads_before = torch.get_num_threads()
+        per_threads = {}
         for n in args.threads:
             torch.set_num_threads(n)
-            r = bench_inference(model, eval_ds, cfg, args.frames, timer)
+            r = per_threads[n] = bench_inference(model, eval_ds, cfg, args.frames, timer)
             print(f"inference, {n} thread(s): " + ", ".join(
                 f"{k}={v:.0f}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()))
             result[f"infer_ms_per_frame_t{n}"] = r["infer_ms_per_frame"]
-            if n == min(args.threads, key=lambda t: result[f"infer_ms_per_frame_t{t}"]):
-                result.update({k: v for k, v in r.items() if k != "infer_ms_per_frame"})
-        best = min(args.threads, key=lambda t: result[f"infer_ms_per_frame_t{t}"])
-        result["infer_ms_per_frame"] = result[f"infer_ms_per_frame_t{best}"]
+        best = min(per_threads, key=lambda t: per_threads[t]["infer_ms_per_frame"])
+        result.update(per_threads[best])  # the per-module figures of the faster setting
         result["infer_threads"] = best
         result["peak_rss_mb_inference"] = peak_rss_mb()
         torch.set_num_threads(best)

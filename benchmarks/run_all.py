@@ -5,8 +5,9 @@ prints its own details. This driver runs each one in a fresh process (so peak
 RSS figures are per benchmark), collects the dicts, and writes one Markdown
 file with the machine, torch version and thread count at the top.
 
-Usage: ``python benchmarks/run_all.py [NAME ...]`` (names without ``bench_``;
-default: all). ``make bench`` runs it.
+Usage: ``python benchmarks/run_all.py [--skip NAME,...] [NAME ...]`` (names
+without ``bench_``; default: all). ``make bench`` runs it. Anything below the
+line ``<!-- notes -->`` in the existing RESULTS.md is kept.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "RESULTS.md"
+NOTES_MARK = "<!-- notes -->"
 
 _DRIVER = """
 import importlib.util, json, sys
@@ -83,6 +85,10 @@ def run_one(script: Path) -> tuple[dict | None, str, float]:
 
 def main(argv: list[str]) -> int:
     scripts = sorted(HERE.glob("bench_*.py"))
+    skip: set[str] = set()
+    if argv and argv[0] == "--skip":
+        skip = {f"bench_{n.strip().removeprefix('bench_')}.py" for n in argv[1].split(",")}
+        argv = argv[2:]
     if argv:
         wanted = {f"bench_{n.removeprefix('bench_').removesuffix('.py')}.py" for n in argv}
         scripts = [s for s in scripts if s.name in wanted]
@@ -100,6 +106,9 @@ def main(argv: list[str]) -> int:
     ]
     failed = 0
     for script in scripts:
+        if script.name in skip:
+            lines += [f"## {script.stem}", "", "not run in this pass (`--skip`).", ""]
+            continue
         print(f"== {script.name}", flush=True)
         result, log, elapsed = run_one(script)
         print(log, flush=True)
@@ -113,7 +122,10 @@ def main(argv: list[str]) -> int:
         lines += ["", "<details><summary>output</summary>", "", "```", log.strip(), "```", "",
                   "</details>", ""]
     if not argv:
-        RESULTS.write_text("\n".join(lines))
+        notes = ""
+        if RESULTS.exists() and NOTES_MARK in RESULTS.read_text():
+            notes = RESULTS.read_text().split(NOTES_MARK, 1)[1]
+        RESULTS.write_text("\n".join(lines) + "\n" + NOTES_MARK + notes)
         print(f"wrote {RESULTS}")
     else:
         print("\n".join(lines))

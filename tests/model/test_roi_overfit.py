@@ -13,7 +13,10 @@ shared FC of 256. It is trained end to end with Adam until, in eval mode,
   foreground for a car (3D IoU >= 0.55; the best-scored 256), the mean IoU of the
   stage-II refined boxes is higher than that of the candidates themselves,
 
-checked every few iterations, within a bounded number of iterations.
+checked every 5 iterations from the 20th, within 100 iterations (measured: torch seeds
+0 / 1 stop at 50 / 60 iterations for the anchor variant, 50 / 70 for the free one;
+about 2 s (anchor) and 3-4 s (free) per iteration on the shared 2-core machine, so
+this is a ``slow`` test of a few minutes).
 
 ``test_stage_two_learns_to_refine_jittered_rois`` isolates stage II: on the same
 frame, with stage I frozen (untrained), it is trained on freshly jittered copies of
@@ -40,7 +43,7 @@ from parta2.model.roi_losses import roi_losses
 from parta2.model.roi_sampler import RoITargets
 
 RANGE = (0.0, -9.6, -3.0, 19.2, 9.6, 1.0)
-MAX_ITERS = {"anchor": 110, "free": 90}
+MAX_ITERS = {"anchor": 100, "free": 100}
 MIN_ITERS = 20
 CHECK_EVERY = 5
 LR = 3e-3
