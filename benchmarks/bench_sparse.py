@@ -15,7 +15,7 @@ conv_out SparseConv (3,1,1) stride (2,1,1) 64->128, decoder up-blocks 64-64-32-1
 block a SubM), BatchNorm1d + ReLU after every convolution.
 
 Each configuration runs in its own subprocess (so peak RSS is its own; with
-``OMP_WAIT_POLICY=PASSIVE`` unless the environment sets it, see ``_child``):
+``GOMP_SPINCOUNT=20000`` unless the environment sets OpenMP waiting, see ``_omp_env``):
 parta2.sparse with ``--threads`` threads and spconv's CPU build with 1 thread
 (its only correct setting; it races with more). Forward is timed in eval mode
 under ``no_grad``; forward + backward in train mode with loss
@@ -262,13 +262,31 @@ def run_config(backend: str, threads: int, runs: int, backward: bool = True) -> 
     return result
 
 
+def _omp_env() -> dict:
+    """OpenMP waiting for the children, unless the caller's environment chooses.
+
+    libgomp's default lets idle threads spin for ~300 000 iterations. On this shared 2-core
+    machine any other busy process then makes every parallel op wait for a descheduled,
+    spinning partner: 2-thread runs become 10-30x slower than 1-thread ones. A short spin
+    (``GOMP_SPINCOUNT=20000``) keeps back-to-back parallel ops fast and sleeps soon after
+    (measured at load ~2: forward 290-320 ms vs 8 s with the default, 500-570 ms with
+    ``OMP_WAIT_POLICY=PASSIVE``)."""
+    if "OMP_WAIT_POLICY" in os.environ or "GOMP_SPINCOUNT" in os.environ:
+        return {}
+    return {"GOMP_SPINCOUNT": "20000"}
+
+
+def _omp_setting() -> str:
+    env = {**_omp_env(), **{k: os.environ[k] for k in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")
+                            if k in os.environ}}
+    return " ".join(f"{k}={v}" for k, v in sorted(env.items())) or "libgomp default"
+
+
 def _child(backend: str, threads: int, runs: int) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--child", backend,
            "--threads", str(threads), "--runs", str(runs)]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
-    # Idle OpenMP threads sleep instead of spinning: on a shared, oversubscribed machine
-    # spinning threads make every parallel op wait for a descheduled partner (10-20x slower).
-    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    env.update(_omp_env())
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False,
                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
@@ -308,7 +326,7 @@ def main(argv: list[str] | None = None) -> dict:
     load_after = os.getloadavg()
     print(f"Part-A2 UNet, KITTI-like scan; load average before {load[0]:.2f}, "
           f"after {load_after[0]:.2f} on {os.cpu_count()} cores (shared machine: noisy figures); "
-          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'PASSIVE')}")
+          f"{_omp_setting()}")
     first = runs[0]
     if "voxels" in first:
         print(f"voxels {first['voxels']}, sites per encoder level {first['sites_per_level']}, "
@@ -316,7 +334,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'backend':<16}{'threads':>8}{'forward ms':>12}{'fwd+bwd ms':>12}{'peak RSS MB':>13}")
     figures: dict = {"voxels": first.get("voxels"), "load_avg_before": round(load[0], 2),
                      "load_avg_after": round(load_after[0], 2),
-                     "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}
+                     "OpenMP": _omp_setting()}
     for r in runs:
         name = "parta2.sparse" if r["backend"] == "torch" else "spconv (CPU)"
         tag = f"{'parta2' if r['backend'] == 'torch' else 'spconv'} {r['threads']}T"

@@ -27,11 +27,13 @@ NOTES_MARK = "<!-- notes -->"
 
 _DRIVER = """
 import importlib.util, json, sys
-spec = importlib.util.spec_from_file_location("bench", sys.argv[1])
+script, out_json = sys.argv[1], sys.argv[2]
+sys.argv = [script]
+spec = importlib.util.spec_from_file_location("bench", script)
 mod = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(mod)
 result = mod.main()
-with open(sys.argv[2], "w") as fh:
+with open(out_json, "w") as fh:
     json.dump(result if isinstance(result, dict) else {"result": result}, fh, default=str)
 """
 

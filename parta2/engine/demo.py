@@ -53,7 +53,7 @@ _CHEAPER = ["train.eval_split=", "data.max_voxels_train=8000", "model.roi_head.r
             "model.proposal.train.post_max=256",
             "data.sampler.sample_groups={Car: 12, Pedestrian: 6, Cyclist: 6}"]
 FULL = DemoPlan(frames=32, val_fraction=0.25, config="parta2_anchor_synth_small.yaml",
-                overrides=["train.epochs=3", *_CHEAPER])
+                overrides=["train.epochs=3", "train.log_every=2", *_CHEAPER])
 FAST = DemoPlan(frames=4, val_fraction=0.5, config="parta2_anchor_synth_small.yaml",
                 overrides=["train.epochs=1", "train.batch_size=1", *_CHEAPER,
                            "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]",
@@ -147,7 +147,7 @@ def run_demo(out: Path, fast: bool = False) -> int:
         "Car 3D AP (R40, moderate) on the synthetic val split: "
         + (f"{ap:.2f}" if ap is not None else "n/a"),
         f"dataset:      {data}",
-        f"run folder:   {out / 'run'} (config.yaml, log.txt, metrics.jsonl, loss.png, ap.png)",
+        f"run folder:   {out / 'run'} (config.yaml, log.txt, metrics.jsonl, loss.png)",
         f"checkpoint:   {checkpoint}",
         f"evaluation:   {out / 'eval'} (data/ KITTI results, metrics.json, kitti_table.txt)",
         f"KITTI table:  {out / 'kitti_table.txt'}",
