@@ -31,8 +31,6 @@ at most ``roi_head.max_detections`` per frame.
 
 from __future__ import annotations
 
-import importlib
-import warnings
 from dataclasses import dataclass
 
 import torch
@@ -44,6 +42,7 @@ from parta2.model.config import ModelConfig
 from parta2.model.free_head import FreeHead
 from parta2.model.point_head import PointHead, PointTargets
 from parta2.model.proposal_layer import ProposalLayer
+from parta2.model.roi_head import build_roi_head
 from parta2.structures import Batch, Detections, Losses, PointOutputs, Proposals
 
 __all__ = ["PartA2", "StageOneOutput", "build_model"]
@@ -219,23 +218,11 @@ def _frame_id(batch: Batch, b: int) -> str:
     return batch.frame_ids[b] if b < len(batch.frame_ids) else ""
 
 
-def _build_roi_head(cfg: ModelConfig, class_names: list[str]) -> nn.Module | None:
-    """``parta2.model.roi_head.build_roi_head(cfg, class_names)`` if stage II is built."""
-    try:
-        mod = importlib.import_module("parta2.model.roi_head")
-    except ModuleNotFoundError as exc:
-        if exc.name != "parta2.model.roi_head":
-            raise
-        warnings.warn("parta2.model.roi_head is not built yet: running stage I only", stacklevel=3)
-        return None
-    return mod.build_roi_head(cfg, class_names)
-
-
 def build_model(cfg: ModelConfig, class_names: list[str]) -> PartA2:
     """The detector of ``cfg`` for ``class_names`` (label k = class_names[k-1]).
 
     Stage II comes from ``parta2.model.roi_head.build_roi_head(cfg, class_names)``
     unless ``cfg.stage_one_only``.
     """
-    roi_head = None if cfg.stage_one_only else _build_roi_head(cfg, class_names)
+    roi_head = None if cfg.stage_one_only else build_roi_head(cfg, class_names)
     return PartA2(cfg, class_names, roi_head=roi_head)
