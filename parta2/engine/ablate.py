@@ -49,7 +49,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +58,7 @@ from torch import nn
 
 from parta2.config import apply_overrides, load_yaml
 from parta2.errors import ConfigError, Parta2Error
+from parta2.machine import cpu_name
 
 __all__ = [
     "PaperRow",
@@ -423,14 +423,7 @@ def _meta(data_root: Path, budget: int, base_config, overrides, cfg, n_train: in
         n_val = len(split_dir_and_ids(data_root, "val")[1])
     except (Parta2Error, OSError):
         n_val = None
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_name()
     return {
         "command": command, "data": str(data_root), "train_frames": n_train, "val_frames": n_val,
         "budget": budget, "batch_size": cfg.train.batch_size, "seed": cfg.train.seed,
