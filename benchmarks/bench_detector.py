@@ -23,7 +23,8 @@ Targets (issue 8) on the 2-core CPU: inference <= 800 ms/frame, peak RSS <= 3 GB
 training <= 4 s/frame. The machine is shared: figures taken while others run are
 noisy (and torch with 2 threads on 2 busy cores can be slower than with 1).
 
-Usage: ``python benchmarks/bench_detector.py [--frames 3] [--steps 3] [--threads 1 2]``.
+Usage: ``python benchmarks/bench_detector.py [--frames 3] [--steps 3] [--threads 1 2]
+[--set key=value ...]``.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from parta2.data.kitti.dataset import KittiDataset
 from parta2.data.pipeline import collate
 from parta2.data.synthetic import generate_dataset
 from parta2.engine.config import load_config
+from parta2.engine.train import build_optimizer
 from parta2.model import roi_head as roi_head_mod
 from parta2.model.parta2 import build_model
 
@@ -138,7 +140,7 @@ def bench_inference(model, dataset, cfg, frames: int, timer: ModuleTimer) -> dic
 
 def bench_training(model, dataset, cfg, steps: int) -> dict:
     model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    opt = build_optimizer(model, cfg.train)  # the trainer's (fused Adam where torch has it)
     times = []
     for s in range(steps + 1):
         frames = [dataset[(2 * s) % len(dataset)], dataset[(2 * s + 1) % len(dataset)]]
@@ -159,8 +161,10 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--frames", type=int, default=3, help="timed inference frames")
     ap.add_argument("--steps", type=int, default=2, help="timed training steps")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override, e.g. model.rpn.bf16_autocast=true")
     args = ap.parse_args(argv or [])
-    cfg = load_config(CONFIG)
+    cfg = load_config(CONFIG, args.set)
     cfg.data.sampler.enabled = False
     torch.manual_seed(0)
     model = build_model(cfg.model, cfg.data.classes)

@@ -79,6 +79,10 @@ class TrainConfig:
         sync_bn: with several CUDA processes, convert BatchNorm layers to
             ``torch.nn.SyncBatchNorm`` (torch supports it on CUDA only; ignored on
             CPU with a note in log.txt).
+        precise_bn_batches: before each evaluation and at the end of training,
+            re-estimate every BatchNorm layer's running statistics as the average over
+            this many fixed training batches (``parta2.engine.precise_bn``; the moving
+            averages of short small-batch runs are far off); 0 = keep the moving averages.
         find_unused_parameters: DistributedDataParallel's flag; needed when
             some parameters get no gradient in a step.
         dist_timeout_min: collective-operation timeout with several processes
@@ -116,6 +120,7 @@ class TrainConfig:
     amp: bool = True
     cpu_bf16: bool = False
     sync_bn: bool = False
+    precise_bn_batches: int = 24
     find_unused_parameters: bool = False
     dist_timeout_min: float = 60.0
     max_nonfinite_steps: int = 5
@@ -126,6 +131,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.precise_bn_batches < 0:
+            raise ValueError(f"precise_bn_batches must be >= 0, got {self.precise_bn_batches}")
         if self.weight_decay < 0:
             raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
         if self.epochs < 1 or self.batch_size < 1:

@@ -128,7 +128,13 @@ def build_optimizer(model: nn.Module, tcfg: TrainConfig) -> torch.optim.Optimize
     """Adam (L2 decay) or AdamW (decoupled decay) over the trainable parameters."""
     params = [p for p in model.parameters() if p.requires_grad]
     cls = torch.optim.AdamW if tcfg.optimizer == "adamw" else torch.optim.Adam
-    return cls(params, lr=tcfg.lr, betas=tuple(tcfg.betas), weight_decay=tcfg.weight_decay)
+    kwargs = dict(lr=tcfg.lr, betas=tuple(tcfg.betas), weight_decay=tcfg.weight_decay)
+    # The fused kernel (torch >= 2.4 on CPU) is ~4x faster than the default foreach one on
+    # this detector's 50M parameters (0.14 -> 0.035 s per step, 2 CPU threads).
+    try:
+        return cls(params, fused=True, **kwargs)
+    except (RuntimeError, TypeError, ValueError):  # older torch, or a device without it
+        return cls(params, **kwargs)
 
 
 def _cosine_factor(step: int, total: int, tcfg: TrainConfig) -> float:
@@ -386,6 +392,35 @@ class _Trainer:
                 self.best_value = value
         D.barrier(self.dist)
 
+    def precise_bn(self, epoch: int) -> None:
+        """Re-estimate the BN running statistics (``parta2.engine.precise_bn``) over
+        ``train.precise_bn_batches`` fixed training batches of this epoch, without touching
+        the training RNG streams; every process takes part (statistics averaged)."""
+        from parta2.engine.precise_bn import bn_layers, update_bn_stats
+
+        tcfg = self.tcfg
+        if tcfg.precise_bn_batches <= 0 or not bn_layers(self.model):
+            return
+        rng = capture_rng_state()
+        world, rank = self.dist.world_size, self.dist.rank
+        want = tcfg.precise_bn_batches * tcfg.batch_size * world
+        order = torch.randperm(len(self.train_set), generator=torch.Generator().manual_seed(
+            derive_seed(tcfg.seed, 2, epoch)))
+        idx = order.repeat(math.ceil(want / len(order)))[:want][rank::world].tolist()
+        loader = self.components.make_loader(self.train_set, self.cfg, tcfg.batch_size,
+                                             tcfg.num_workers, idx)  # a list is a sampler
+
+        def forward(batch):
+            with self._autocast():
+                self.model(batch.to(self.device))
+
+        n = update_bn_stats(self.model, loader, forward,
+                            reduce=(lambda t: D.all_reduce_mean(t, self.dist))
+                            if self.dist.enabled else None)
+        restore_rng_state(rng)
+        self.log.info(f"epoch {epoch + 1}: BN statistics re-estimated over {n} batches "
+                      f"({len(idx)} training frames per process)")
+
     # ---------------------------------------------------------------- loop
 
     def _epoch_batches(self, epoch: int, start_batch: int):
@@ -508,6 +543,7 @@ class _Trainer:
         tcfg = self.tcfg
         self.is_best = False
         if epoch + 1 == tcfg.epochs or (tcfg.eval_every and (epoch + 1) % tcfg.eval_every == 0):
+            self.precise_bn(epoch)
             self.evaluate(epoch, step)
         self.save(epoch + 1, 0, step)
         if self.dist.is_main:

@@ -55,7 +55,7 @@ from parta2.model.config import LossWeights, ModelConfig, RoIHeadConfig
 from parta2.model.roi_coder import decode_refinement
 from parta2.model.roi_losses import roi_losses
 from parta2.model.roi_sampler import RoITargets, sample_rois_for_batch
-from parta2.ops import roiaware_pool3d
+from parta2.ops import roi_point_pairs, roiaware_pool3d
 from parta2.structures import Batch, Detections, Losses, PointOutputs, Proposals
 
 __all__ = [
@@ -133,8 +133,11 @@ def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch
             continue
         rows = torch.nonzero(points.batch_idx == b).squeeze(1)
         xyz = points.coords.index_select(0, rows).to(rois_b.dtype)
-        p, occ = roiaware_pool3d(rois_b, xyz, part_feats.index_select(0, rows), size, "avg", cap)
-        f, _ = roiaware_pool3d(rois_b, xyz, points.features.index_select(0, rows), size, "max", cap)
+        pairs = roi_point_pairs(rois_b, xyz, size)  # one membership test for both poolings
+        p, occ = roiaware_pool3d(rois_b, xyz, part_feats.index_select(0, rows), size, "avg", cap,
+                                 pairs=pairs)
+        f, _ = roiaware_pool3d(rois_b, xyz, points.features.index_select(0, rows), size, "max", cap,
+                               pairs=pairs)
         parts.append(p)
         feats.append(f)
         occs.append(occ)

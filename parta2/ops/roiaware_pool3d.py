@@ -98,6 +98,7 @@ def roiaware_pool3d(
     out_size: int | Sequence[int] = (14, 14, 14),
     mode: str = "max",
     max_points_per_voxel: int | None = None,
+    pairs: RoIPointPairs | None = None,
 ) -> RoIPoolResult:
     """RoI-aware max / average pooling of point features into each RoI's canonical grid.
 
@@ -111,6 +112,9 @@ def roiaware_pool3d(
         mode: ``'max'`` or ``'avg'``.
         max_points_per_voxel: keep only this many lowest-index points per (RoI, cell);
             ``None`` keeps all.
+        pairs: the membership of ``points`` in ``rois`` from :func:`roi_point_pairs` with
+            the same ``out_size``, when pooling several feature sets over the same points
+            (RoI-aware pooling of part features and backbone features): computed once.
 
     Returns:
         :class:`RoIPoolResult` ``(pooled (R, X, Y, Z, C), occupied (R, X, Y, Z) bool)``.
@@ -146,7 +150,14 @@ def roiaware_pool3d(
 
     num_rois, num_points, channels = rois.shape[0], points.shape[0], features.shape[1]
     cells_per_roi = size[0] * size[1] * size[2]
-    roi_idx, pt_idx, cell = _inside_pairs(rois, points, size)
+    if pairs is None:
+        roi_idx, pt_idx, cell = _inside_pairs(rois, points, size)
+    else:
+        roi_idx, pt_idx, cell = pairs
+        if roi_idx.numel() and (int(roi_idx.max()) >= rois.shape[0]
+                                or int(pt_idx.max()) >= points.shape[0]
+                                or bool((cell.max(0).values >= torch.tensor(size, device=cell.device)).any())):
+            raise ValueError("pairs do not belong to these rois / points / out_size")
     lin = roi_idx * cells_per_roi + (cell[:, 0] * size[1] + cell[:, 1]) * size[2] + cell[:, 2]
     if max_points_per_voxel is not None:
         lin, pt_idx = _keep_first_points(lin, pt_idx, num_points, max_points_per_voxel)

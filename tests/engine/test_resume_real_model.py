@@ -41,6 +41,9 @@ def test_real_model_resume_is_bit_exact(prepared, tmp_path):
     a, b = load_checkpoint(full.last_checkpoint), load_checkpoint(cut.last_checkpoint)
     assert a["model"].keys() == b["model"].keys()
     assert any("running_mean" in k for k in a["model"])  # BatchNorm statistics compared too
+    # the final epoch re-estimated the BN statistics (precise BN) in both runs
+    assert "BN statistics re-estimated" in (tmp_path / "full" / "log.txt").read_text()
+    assert "BN statistics re-estimated" in (tmp_path / "cut" / "log.txt").read_text()
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
     for i, state in a["optimizer"]["state"].items():

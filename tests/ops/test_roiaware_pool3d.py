@@ -411,3 +411,18 @@ def test_candidate_prefilter_scales_with_points_near_rois():
     cand = set(zip(roi_idx.tolist(), pt_idx.tolist()))
     pairs = roi_point_pairs(rois, points, 2)
     assert set(zip(pairs.roi_index.tolist(), pairs.point_index.tolist())) <= cand
+
+
+@pytest.mark.parametrize("mode", ["max", "avg"])
+def test_precomputed_pairs_give_the_same_pooling(mode):
+    rois, points, features = random_scene(4)
+    pairs = roi_point_pairs(rois, points, (4, 5, 3))
+    direct = roiaware_pool3d(rois, points, features, (4, 5, 3), mode, max_points_per_voxel=3)
+    shared = roiaware_pool3d(rois, points, features, (4, 5, 3), mode, max_points_per_voxel=3,
+                             pairs=pairs)
+    assert torch.equal(direct.occupied, shared.occupied)
+    assert torch.equal(direct.pooled, shared.pooled)
+    with pytest.raises(ValueError, match="pairs do not belong"):
+        roiaware_pool3d(rois[:2], points, features, (4, 5, 3), mode, pairs=pairs)
+    with pytest.raises(ValueError, match="pairs do not belong"):
+        roiaware_pool3d(rois, points, features, (2, 2, 2), mode, pairs=pairs)

@@ -118,7 +118,13 @@ def _paint(rng):
 
 
 def car(rng: np.random.Generator, size=None, name: str = "Car") -> Template:
-    """Body, glass cabin with a roof, four wheels (Car; also the base of Van)."""
+    """Body, bonnet, stepped windscreen, glass cabin with a roof, four wheels (Car; base of Van).
+
+    Like a real car the shape is clearly not symmetric front to back: the cabin sits
+    behind the middle, the bonnet in front of it is lower than the rear deck and the
+    windscreen steps up from it. A front/back-symmetric car would make the heading,
+    and with it the part locations x and y, unobservable from the points.
+    """
     l, w, h = size or sample_size(name, rng)
     L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN - LABEL_MARGIN_BOTTOM
     b = _Builder(name)
@@ -129,15 +135,21 @@ def car(rng: np.random.Generator, size=None, name: str = "Car") -> Template:
     for sx in (1, -1):
         for sy in (1, -1):
             b.add(CYL_Y, (sx * (L / 2 - overhang), sy * (W / 2 - 0.11), rw), (rw, 0.1, rw), 0.05)
-    b.box((-L / 2, -W / 2, 0.55 * rw), (L / 2, W / 2, belt), paint)
-    cab_len = L * float(rng.uniform(0.45, 0.58))
-    cab_x = -L * float(rng.uniform(0.0, 0.08))
+    cab_len = L * float(rng.uniform(0.42, 0.52))
+    cab_x = -L * float(rng.uniform(0.06, 0.12))
+    cab_front = cab_x + cab_len / 2
+    screen = float(rng.uniform(0.25, 0.4))  # windscreen step, in front of the cabin
+    hood_drop = H * float(rng.uniform(0.06, 0.12))
+    b.box((-L / 2, -W / 2, 0.55 * rw), (cab_front, W / 2, belt), paint)  # rear body
+    b.box((cab_front, -W / 2, 0.55 * rw), (L / 2, W / 2, belt - hood_drop), paint)  # bonnet
     inset = float(rng.uniform(0.06, 0.12))
     roof = 0.05
     b.box((cab_x - cab_len / 2, -W / 2 + inset, belt),
-          (cab_x + cab_len / 2, W / 2 - inset, H - roof), 0.08, drop=0.4)
+          (cab_front, W / 2 - inset, H - roof), 0.08, drop=0.4)
+    b.box((cab_front, -W / 2 + inset, belt - hood_drop),
+          (cab_front + screen, W / 2 - inset, belt + 0.4 * (H - belt)), 0.08, drop=0.4)
     b.box((cab_x - cab_len / 2 + 0.1, -W / 2 + inset + 0.05, H - roof),
-          (cab_x + cab_len / 2 - 0.1, W / 2 - inset - 0.05, H), paint)
+          (cab_front - 0.1, W / 2 - inset - 0.05, H), paint)
     return b.build(LABEL_MARGIN)
 
 
