@@ -301,6 +301,11 @@ class RoIHeadConfig:
             (OpenPCDet ``SAMPLE_ROI_BY_EACH_CLASS``).
         add_gt_rois: append the GT boxes to the RoIs before sampling in training
             (detectron2 ``proposal_append_gt``; OpenPCDet's Part-A² does not: False).
+        jittered_gt_rois: in training, also append this many randomly perturbed copies
+            of each GT box to the RoIs (0 = none, the paper's setting). Stage II then has
+            positives of every IoU from the first step on, while stage I still proposes
+            few boxes near the objects. ``gt_roi_jitter`` = (centre sigma as a fraction
+            of each box side, size sigma of the log scale factor, heading sigma in rad).
         part_score_threshold: pooled part locations of points whose segmentation
             score is below this are zeroed (OpenPCDet ``SEG_MASK_SCORE_THRESH`` 0.3;
             0 disables).
@@ -335,6 +340,8 @@ class RoIHeadConfig:
     downsample: bool = True
     sample_by_class: bool = True
     add_gt_rois: bool = False
+    jittered_gt_rois: int = 0
+    gt_roi_jitter: tuple[float, float, float] = (0.1, 0.1, 0.15)
     part_score_threshold: float = 0.3
     corner_loss_beta: float = 1.0
     code_weights: tuple[float, float, float, float, float, float, float] = (1.0,) * 7
@@ -349,6 +356,8 @@ class RoIHeadConfig:
             )
         if not 0.0 <= self.score_iou_lo < self.score_iou_hi:
             raise ValueError("roi_head: need 0 <= score_iou_lo < score_iou_hi")
+        if self.jittered_gt_rois < 0 or any(float(v) < 0 for v in self.gt_roi_jitter):
+            raise ValueError("roi_head.jittered_gt_rois and gt_roi_jitter must be >= 0")
         if self.roi_per_image < 1 or self.max_detections < 1:
             raise ValueError("roi_head.roi_per_image and max_detections must be >= 1")
 

@@ -32,6 +32,9 @@ Rules (:func:`sample_rois`):
 RoI set (detectron2 does, ``proposal_append_gt``); ``add_gt_rois`` (default
 False) appends each frame's GT boxes (score 1) to its proposals before
 matching — useful when stage I is still untrained and gives no positive.
+``jittered_gt_rois`` (default 0) appends that many perturbed copies of each GT
+box instead (:func:`jitter_boxes`): positives of every IoU, so that the
+refinement and the IoU-guided score learn from the first step on.
 
 Targets: the matched GT box of each sampled RoI (the RoI itself where there
 is none, so that encoding stays finite), its IoU, ``fg`` (= the box
@@ -56,6 +59,7 @@ __all__ = [
     "iou_soft_labels",
     "score_targets",
     "sample_rois_for_batch",
+    "jitter_boxes",
 ]
 
 
@@ -182,6 +186,21 @@ def score_targets(iou: Tensor, cfg: RoIHeadConfig) -> Tensor:
 
 
 @torch.no_grad()
+def jitter_boxes(boxes: Tensor, sigmas: tuple[float, float, float], copies: int,
+                 generator: torch.Generator | None = None) -> Tensor:
+    """``copies`` perturbed versions of each box, (copies * M, 7), copy-major.
+
+    Centre moved by N(0, (sigma_c * size)^2) per axis (in the LiDAR frame), each size
+    scaled by exp(N(0, sigma_s^2)), heading turned by N(0, sigma_h^2).
+    """
+    sc, ss, sh = (float(v) for v in sigmas)
+    b = boxes.repeat(copies, 1)
+    noise = torch.randn(b.shape[0], 7, generator=generator, dtype=b.dtype).to(b.device)
+    return torch.cat([b[:, 0:3] + noise[:, 0:3] * sc * b[:, 3:6],
+                      b[:, 3:6] * torch.exp(noise[:, 3:6] * ss),
+                      b[:, 6:7] + noise[:, 6:7] * sh], dim=1)
+
+
 def sample_rois_for_batch(proposals: Proposals, gt_boxes: Tensor, gt_labels: Tensor,
                           cfg: RoIHeadConfig, generator: torch.Generator | None = None
                           ) -> RoITargets:
@@ -191,7 +210,8 @@ def sample_rois_for_batch(proposals: Proposals, gt_boxes: Tensor, gt_labels: Ten
         proposals: (B, R) padded stage-I proposals (``roi_labels`` 0 = padding).
         gt_boxes: (B, M, 7) zero-padded GT; gt_labels: (B, M) int64, 0 = padding.
         cfg: ``roi_per_image``, ``fg_fraction``, ``fg_iou``, ``bg_iou_lo``,
-            ``hard_bg_ratio``, ``sample_by_class``, ``add_gt_rois``, score settings.
+            ``hard_bg_ratio``, ``sample_by_class``, ``add_gt_rois``, ``jittered_gt_rois``,
+            score settings.
     Returns:
         :class:`RoITargets` of ``S = sum_b S_b`` RoIs, frames in order.
     """
@@ -206,6 +226,11 @@ def sample_rois_for_batch(proposals: Proposals, gt_boxes: Tensor, gt_labels: Ten
             rois = torch.cat([rois, gt])
             labels = torch.cat([labels, gt_lab])
             scores = torch.cat([scores, scores.new_ones(gt.shape[0])])
+        if cfg.jittered_gt_rois and gt.shape[0]:
+            k = int(cfg.jittered_gt_rois)
+            rois = torch.cat([rois, jitter_boxes(gt, cfg.gt_roi_jitter, k, generator)])
+            labels = torch.cat([labels, gt_lab.repeat(k)])
+            scores = torch.cat([scores, scores.new_ones(gt.shape[0] * k)])
         max_iou, gt_index = match_rois(rois, labels, gt, gt_lab, cfg.sample_by_class)
         keep = sample_rois(max_iou, cfg.roi_per_image, cfg.fg_fraction, cfg.fg_iou,
                            cfg.bg_iou_lo, cfg.hard_bg_ratio, generator)

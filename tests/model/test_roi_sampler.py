@@ -8,6 +8,7 @@ import torch
 from parta2.model.config import RoIHeadConfig
 from parta2.model.roi_sampler import (
     iou_soft_labels,
+    jitter_boxes,
     match_rois,
     sample_rois,
     sample_rois_for_batch,
@@ -163,3 +164,30 @@ def test_config_rejects_inconsistent_settings(bad):
         RoIHeadConfig(**bad)
     if "pool_size" in bad:
         RoIHeadConfig(pool_size=(7, 7, 7), downsample=False)  # fine without down-sampling
+
+
+def test_jittered_gt_rois_give_positives_of_spread_iou():
+    props = _proposals([[]], [[]])
+    gt = torch.tensor([[_box(3.0, heading=0.4), _box(-4.0, heading=-1.0)]])
+    gt_labels = torch.tensor([[1, 1]])
+    cfg = RoIHeadConfig(roi_per_image=32, jittered_gt_rois=20)
+    gen = torch.Generator().manual_seed(0)
+    t = sample_rois_for_batch(props, gt, gt_labels, cfg, generator=gen)
+    assert len(t) == 32 and int(t.fg.sum()) >= 8
+    assert 0.0 < float(t.iou.min()) and float(t.iou.max()) < 1.0  # none is the GT itself
+    assert float(t.iou.max() - t.iou.min()) > 0.2  # IoUs of every kind for the score branch
+    again = sample_rois_for_batch(props, gt, gt_labels, cfg, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(t.rois, again.rois)  # the generator decides
+
+
+def test_jitter_boxes_statistics():
+    box = torch.tensor([[10.0, -2.0, -1.0, 4.0, 2.0, 1.5, 0.3]])
+    j = jitter_boxes(box, (0.1, 0.1, 0.15), 4000, torch.Generator().manual_seed(1))
+    assert j.shape == (4000, 7)
+    torch.testing.assert_close(j[:, :3].std(0), torch.tensor([0.4, 0.2, 0.15]), rtol=0.08, atol=0)
+    torch.testing.assert_close(torch.log(j[:, 3:6] / box[:, 3:6]).std(0),
+                               torch.full((3,), 0.1), rtol=0.08, atol=0)
+    assert abs(float((j[:, 6] - 0.3).std()) - 0.15) < 0.012
+    assert bool((j[:, 3:6] > 0).all())
+    with pytest.raises(ValueError):
+        RoIHeadConfig(jittered_gt_rois=-1)
