@@ -2,8 +2,8 @@
 
 1. ``OUT/data``: a synthetic KITTI-layout dataset (``parta2.data.synthetic``)
    and its GT-sampling database (``parta2.data.database``);
-2. ``OUT/run``: a small Part-A² (``configs/parta2_anchor_synth_small.yaml``
-   plus the budget overrides below) trained on its train split;
+2. ``OUT/run``: a small Part-A² (``configs/parta2_car_synth_demo.yaml``: the paper
+   architecture, Car only, a CPU budget) trained on its train split;
 3. ``OUT/eval``: ``last.pt`` evaluated on val — KITTI result files,
    ``kitti_table.txt``, ``metrics.json`` (AP, recall, part error);
 4. ``OUT/pictures``: BEV pictures and interactive HTML pages of a few val
@@ -46,20 +46,15 @@ class DemoPlan:
     seed: int = 0
 
 
-# Budget knobs on top of the small synthetic config. Training does not evaluate on the
-# way (the demo evaluates last.pt once, afterwards); the per-step cost is cut with a
-# voxel cap, fewer stage-II RoIs and fewer pasted GT objects.
-_CHEAPER = ["train.eval_split=", "data.max_voxels_train=8000", "model.roi_head.roi_per_image=64",
-            "model.proposal.train.post_max=256",
-            "data.sampler.sample_groups={Car: 12, Pedestrian: 6, Cyclist: 6}"]
-FULL = DemoPlan(frames=32, val_fraction=0.25, config="parta2_anchor_synth_small.yaml",
-                overrides=["train.epochs=3", "train.log_every=2", *_CHEAPER])
-FAST = DemoPlan(frames=4, val_fraction=0.5, config="parta2_anchor_synth_small.yaml",
-                overrides=["train.epochs=1", "train.batch_size=1", *_CHEAPER,
-                           "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]",
+# The demo config (configs/parta2_car_synth_demo.yaml) holds the budget choices: Car only,
+# batch 1, 3 epochs, no evaluation during training (the demo evaluates last.pt once,
+# afterwards). FULL: 256 training frames x 3 epochs = 768 steps; FAST: a smoke test.
+FULL = DemoPlan(frames=288, val_fraction=1 / 9, config="parta2_car_synth_demo.yaml")
+FAST = DemoPlan(frames=4, val_fraction=0.5, config="parta2_car_synth_demo.yaml",
+                overrides=["train.epochs=1", "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]",
                            "data.max_voxels_train=2000", "data.max_voxels_test=6000",
                            "model.proposal.train.post_max=64", "model.roi_head.roi_per_image=16",
-                           "model.proposal.test.post_max=16"],
+                           "model.proposal.test.post_max=16", "train.precise_bn_batches=2"],
                 pictures=1)
 
 

@@ -1,0 +1,77 @@
+# Part-A2-anchor for `parta2 demo` / `make demo`: Car only, on the small synthetic grid, sized
+# so that synthesis + training + evaluation fit in 15 minutes on a 2-core CPU. The paper
+# architecture (channels, heads, RoI-aware pooling 14^3, sparse part aggregation) with these
+# budget choices, all for speed on a short run:
+#   - one class (Car: the class the demo reports), so one anchor size and class-agnostic heads;
+#   - batch 1, 64 training RoIs per frame (of 256 proposals), shared FC 256 x 3 (OpenPCDet's
+#     PartA2 width; DESIGN.md's 512 x 3 doubles the largest weight matrix);
+#   - two jittered copies of every GT box as extra stage-II training RoIs (so stage II learns
+#     from the first step, before stage I proposes well; roi_head.jittered_gt_rois);
+#   - lr 0.003 with a 20-step warm-up, cosine to 0 over the run.
+# Derived from parta2_anchor_synth_small.yaml (which keeps the 3 classes and paper defaults).
+description: "Part-A2-anchor, Car only, small synthetic grid (CPU demo budget)"
+data:
+  classes: [Car]
+  point_cloud_range: [0.0, -20.0, -3.0, 40.0, 20.0, 1.0]
+  voxel_size: [0.1, 0.1, 0.1]          # grid 400 x 400 x 40; BEV 50 x 50, 0.8 m cells
+  max_points_per_voxel: 5
+  max_voxels_train: 16000
+  max_voxels_test: 40000
+  fov_crop: true
+  sampler:
+    sample_groups: {Car: 15}
+model:
+  bn_momentum: 0.1
+  variant: anchor
+  stage_one_only: false
+  use_part_supervision: true
+  backbone:
+    encoder_channels: [16, 32, 64, 64]
+    decoder_channels: [64, 64, 32, 16]
+    decoder_fusion: residual
+    bev_channels: 128
+    bev_height: 2
+  rpn:
+    layer_nums: [5, 5]
+    layer_strides: [1, 2]
+    num_filters: [128, 256]
+    upsample_strides: [1, 2]
+    num_upsample_filters: [256, 256]
+  point_head:
+    focal_alpha: 0.25
+    focal_gamma: 2.0
+    gt_extra_width: [0.2, 0.2, 0.2]
+  anchor_head:
+    anchors:
+      - {class_name: Car, size: [3.9, 1.6, 1.56], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.6, unmatched_threshold: 0.45}
+    iou_type: axis_aligned
+  proposal:
+    train: {pre_max: 9000, post_max: 256, iou_threshold: 0.8}
+    test: {pre_max: 9000, post_max: 100, iou_threshold: 0.7}
+  roi_head:
+    pool_size: [14, 14, 14]
+    roi_per_image: 64
+    fg_fraction: 0.5
+    fg_iou: 0.55
+    jittered_gt_rois: 2
+    shared_fc: [256, 256, 256]
+    score_type: iou
+    score_threshold: 0.1
+    nms_threshold: 0.01
+    max_detections: 100
+  loss:
+    seg: 1.0
+    part: 1.0
+    rpn_cls: 1.0
+    rpn_box: 2.0
+    rpn_dir: 0.1
+train:
+  optimizer: adam
+  lr: 0.003
+  schedule: cosine
+  warmup_steps: 20
+  epochs: 3
+  batch_size: 1
+  num_workers: 0
+  eval_split: ""
+  log_every: 16
