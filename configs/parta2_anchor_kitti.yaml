@@ -24,6 +24,16 @@ model:
     num_filters: [128, 256]
     upsample_strides: [1, 2]
     num_upsample_filters: [256, 256]
+    # CPU only (bf16_autocast is ignored on CUDA): the 2D RPN in bf16, channels-last. On
+    # this project's 2-core AMX CPU (bench_detector): inference 1599 -> 693 ms/frame,
+    # training 5.9 -> 2.9 s/frame, and the same AP within noise on the demo model
+    # (benchmarks/RESULTS.md). Set both false on a CPU without AVX512-bf16 / AMX, where
+    # bf16 convolutions are emulated and slower than float32.
+    channels_last: true
+    bf16_autocast: true
+    # Recompute the RPN blocks in the backward pass: peak training memory 3.2 -> 2.6 GB for
+    # ~10 % more time per step (3.1 s/frame). Set false where memory is plentiful.
+    checkpoint: true
   point_head:
     focal_alpha: 0.25
     focal_gamma: 2.0

@@ -48,8 +48,8 @@ class DemoPlan:
 
 # The demo config (configs/parta2_car_synth_demo.yaml) holds the budget choices: Car only,
 # batch 1, 3 epochs, no evaluation during training (the demo evaluates last.pt once,
-# afterwards). FULL: 256 training frames x 3 epochs = 768 steps; FAST: a smoke test.
-FULL = DemoPlan(frames=288, val_fraction=1 / 9, config="parta2_car_synth_demo.yaml")
+# afterwards). FULL: 240 training frames x 3 epochs = 720 steps; FAST: a smoke test.
+FULL = DemoPlan(frames=270, val_fraction=1 / 9, config="parta2_car_synth_demo.yaml")
 FAST = DemoPlan(frames=4, val_fraction=0.5, config="parta2_car_synth_demo.yaml",
                 overrides=["train.epochs=1", "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]",
                            "data.max_voxels_train=2000", "data.max_voxels_test=6000",

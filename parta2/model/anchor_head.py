@@ -89,15 +89,22 @@ class AnchorHead(nn.Module):
     # ------------------------------------------------------------------ predict
 
     def forward(self, spatial: Tensor) -> AnchorPreds:
-        """(B, C, H8, W8) -> per-anchor outputs in ``(y, x, a)`` order."""
-        b = spatial.shape[0]
+        """(B, C, H8, W8) -> per-anchor outputs in ``(y, x, a)`` order.
 
-        def flat(x: Tensor, per_anchor: int) -> Tensor:
-            return x.permute(0, 2, 3, 1).reshape(b, -1, per_anchor)  # (B, H8*W8*A, per_anchor)
-
-        cls = flat(self.conv_cls(spatial), self.num_classes)
-        box = flat(self.conv_box(spatial), 7)
-        dirs = flat(self.conv_dir(spatial), NUM_DIR_BINS) if self.conv_dir is not None else None
+        The three 1x1 convs run as one GEMM over the channels-last view of the map
+        (same parameters, same results as three ``Conv2d`` calls): the 512-channel map
+        is read once instead of three times and no output needs a permuting copy.
+        """
+        b, c, h, w = spatial.shape
+        convs = [self.conv_cls, self.conv_box] + ([self.conv_dir] if self.conv_dir is not None else [])
+        weight = torch.cat([m.weight.view(m.out_channels, c) for m in convs])  # (sum Cout, C)
+        bias = torch.cat([m.bias for m in convs])
+        out = F.linear(spatial.permute(0, 2, 3, 1), weight, bias)  # (B, H8, W8, sum Cout)
+        parts = out.split([m.out_channels for m in convs], dim=-1)
+        a = self.num_per_location
+        cls = parts[0].reshape(b, h * w * a, self.num_classes)  # (B, H8*W8*A, K)
+        box = parts[1].reshape(b, h * w * a, 7)
+        dirs = parts[2].reshape(b, h * w * a, NUM_DIR_BINS) if self.conv_dir is not None else None
         return AnchorPreds(cls, box, dirs)
 
     def anchors(self, spatial: Tensor, point_cloud_range) -> AnchorSet:

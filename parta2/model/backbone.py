@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from parta2 import sparse as sp
 from parta2.model.config import BackboneConfig, RPNConfig
@@ -308,14 +309,21 @@ class RPNBackbone2D(nn.Module):
         self.out_channels = sum(cfg.num_upsample_filters)
 
     def forward(self, bev: Tensor) -> Tensor:
-        """(B, C, H8, W8) -> (B, 512, H8, W8), float32 (bf16 autocast inside if configured)."""
+        """(B, C, H8, W8) -> (B, 512, H8, W8), float32 (bf16 autocast inside if configured;
+        channels_last memory format with ``channels_last``)."""
         if self.cfg.channels_last:
             bev = bev.contiguous(memory_format=torch.channels_last)
-        with torch.autocast(bev.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16_autocast):
+        bf16 = self.cfg.bf16_autocast and bev.device.type == "cpu"
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             ups = []
             x = bev
+            recompute = self.cfg.checkpoint and self.training and torch.is_grad_enabled()
             for block, deblock in zip(self.blocks, self.deblocks):
-                x = block(x)
-                ups.append(deblock(x))
+                if recompute:  # keep only block outputs; recompute the insides in backward
+                    x = checkpoint(block, x, use_reentrant=False)
+                    ups.append(checkpoint(deblock, x, use_reentrant=False))
+                else:
+                    x = block(x)
+                    ups.append(deblock(x))
             out = torch.cat(ups, dim=1)
-        return out.float().contiguous()
+        return out.float()  # channels_last stays so: the anchor head reads it as (B, H, W, C)

@@ -99,8 +99,13 @@ class RPNConfig:
             bring it back to the BEV map's stride (1, 2).
         num_upsample_filters: width of each deblock (256, 256) -> concat 512.
         channels_last: run the 2D convs in ``torch.channels_last`` layout.
-        bf16_autocast: run the 2D RPN under bf16 autocast (fast on CPUs with
-            AMX / AVX512-bf16; outputs are cast back to float32).
+        bf16_autocast: on the CPU, run the 2D RPN under bf16 autocast (fast on CPUs
+            with AMX / AVX512-bf16, slow without; outputs are cast back to float32).
+            Ignored on CUDA, where the run's own AMP setting (``train.amp``) applies.
+        checkpoint: in training, keep only each block's output and recompute the
+            block's convolutions in the backward pass (``torch.utils.checkpoint``):
+            less peak memory for one more RPN forward. BatchNorm running statistics
+            then get two updates per step (precise BN re-estimates them anyway).
     """
 
     layer_nums: tuple[int, int] = (5, 5)
@@ -110,6 +115,7 @@ class RPNConfig:
     num_upsample_filters: tuple[int, int] = (256, 256)
     channels_last: bool = False
     bf16_autocast: bool = False
+    checkpoint: bool = False
 
 
 @dataclass

@@ -120,3 +120,49 @@ def test_bev_height_mismatch_is_a_clear_error():
                                 voxel_centers=batch.voxel_centers[keep], voxel_num_points=batch.voxel_num_points[keep])
     with pytest.raises(ValueError, match="BEV map has height"):
         model(batch)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_anchor_head_one_gemm_equals_three_convs(channels_last):
+    from parta2.model.anchor_head import AnchorHead
+
+    torch.manual_seed(0)
+    cfg = model_config("anchor")
+    head = AnchorHead(32, CLASSES, cfg.anchor_head)
+    for m in (head.conv_cls, head.conv_box, head.conv_dir):
+        torch.nn.init.normal_(m.bias)
+    x = torch.randn(2, 32, 5, 7, dtype=torch.float64)
+    head = head.double()
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    got = head(x)
+    b = x.shape[0]
+
+    def ref(conv, per):
+        return conv(x).permute(0, 2, 3, 1).reshape(b, -1, per)
+
+    torch.testing.assert_close(got.cls_logits, ref(head.conv_cls, len(CLASSES)))
+    torch.testing.assert_close(got.box_deltas, ref(head.conv_box, 7))
+    torch.testing.assert_close(got.dir_logits, ref(head.conv_dir, 2))
+
+
+def test_rpn_checkpointing_gives_the_same_outputs_and_gradients():
+    from parta2.model.backbone import RPNBackbone2D
+    from parta2.model.config import RPNConfig
+
+    torch.manual_seed(0)
+    small = dict(layer_nums=(1, 1), num_filters=(8, 16), num_upsample_filters=(8, 8))
+    plain = RPNBackbone2D(6, RPNConfig(**small)).double().train()
+    ckpt = RPNBackbone2D(6, RPNConfig(**small, checkpoint=True)).double().train()
+    ckpt.load_state_dict(plain.state_dict())
+    x = torch.randn(2, 6, 8, 10, dtype=torch.float64)
+    outs = []
+    for model in (plain, ckpt):
+        xi = x.clone().requires_grad_(True)
+        out = model(xi)
+        (out * torch.linspace(-1, 1, out.numel(), dtype=out.dtype).view_as(out)).sum().backward()
+        outs.append((out.detach(), xi.grad, [p.grad for p in model.parameters()]))
+    torch.testing.assert_close(outs[0][0], outs[1][0])
+    torch.testing.assert_close(outs[0][1], outs[1][1])
+    for a, b in zip(outs[0][2], outs[1][2]):
+        torch.testing.assert_close(a, b)
