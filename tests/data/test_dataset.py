@@ -62,9 +62,14 @@ def test_synthetic_boxes_hold_their_objects_points(synth_root, split):
             assert intruders.sum() <= 0.01 * max(sim.num_points[k], 100)
             checked += int(sim.num_points[k] > 0)
         # the same boxes tested in the camera frame (KITTI's own convention) agree closely
-        want = camera_frame_counts(frame.points, [sim.objects[k] for k in targets], frame.calib)
+        # (ground returns left out: the label file's 1 cm rounding moves a box's bottom face
+        # by up to 5 mm, and ground points within that band may flip)
+        lifted = sim.point_owner != -1
+        want = camera_frame_counts(frame.points[lifted], [sim.objects[k] for k in targets],
+                                   frame.calib)
+        got_lifted = np.bincount(owner[lifted & (owner >= 0)], minlength=len(targets))
+        assert np.all(np.abs(got_lifted - want) <= 2 + 0.05 * want)
         got = np.bincount(owner[owner >= 0], minlength=len(targets))
-        assert np.all(np.abs(got - want) <= 2 + 0.05 * want)
         # and the dataset's sample (FOV + range crop) counts what is left
         sample = ds[i]
         assert np.all(sample.num_points_in_gt <= got)

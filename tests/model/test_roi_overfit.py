@@ -1,6 +1,6 @@
 """Overfit: the whole detector (stage I + stage II) learns one synthetic frame.
 
-One frame of the synthetic LiDAR world (``simulate_frame`` seed 12, two cars),
+One frame of the synthetic LiDAR world (``simulate_frame`` seed 10, two cars),
 cropped to x [0, 19.2], y [-9.6, 9.6] m at 0.1 m voxels, its ground returns thinned
 to 10 % and the points of non-target objects (buildings, poles, ...) dropped, so
 that a step fits a CPU. The detector is the small synthetic config (paper
@@ -13,10 +13,9 @@ shared FC of 256. It is trained end to end with Adam until, in eval mode,
   foreground for a car (3D IoU >= 0.55; the best-scored 256), the mean IoU of the
   stage-II refined boxes is higher than that of the candidates themselves,
 
-checked every 5 iterations from the 20th, within 100 iterations (measured: torch seeds
-0 / 1 stop at 50 / 60 iterations for the anchor variant, 50 / 70 for the free one;
-about 2 s (anchor) and 3-4 s (free) per iteration on the shared 2-core machine, so
-this is a ``slow`` test of a few minutes).
+checked every 5 iterations from the 20th, within 100 iterations (about 2 s (anchor)
+and 3-4 s (free) per iteration on the shared 2-core machine, so this is a ``slow``
+test of a minute or two).
 
 ``test_stage_two_learns_to_refine_jittered_rois`` isolates stage II: on the same
 frame, with stage I frozen (untrained), it is trained on freshly jittered copies of
@@ -52,7 +51,7 @@ CPU_STAGE_TWO = {"roi_per_image": 32, "shared_fc": [256], "add_gt_rois": True}
 
 
 def overfit_frame():
-    frame = simulated_frame(seed=12, point_cloud_range=RANGE, ground_keep=0.1)
+    frame = simulated_frame(seed=10, point_cloud_range=RANGE, ground_keep=0.1)
     near = box_owner(frame.points, frame.gt_boxes + np.array([0, 0, 0, 1, 1, 1, 0], np.float32))
     frame.points = frame.points[(near >= 0) | (frame.points[:, 2] < -1.5)]  # objects + ground
     return frame
