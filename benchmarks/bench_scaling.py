@@ -214,7 +214,7 @@ def plot(results: list[dict], out_dir: Path) -> list[Path]:
             ax.plot([r["points"] / 1000 for r in rs], [r[key] for r in rs], "o-",
                     color=colours[v], label=f"Part-A2-{v} (3 classes)")
             second = {"peak_rss_mb": ("inference_rss_mb", "forward increment"),
-                      "cpu_seconds": ("seconds", "wall time (shared machine)")}[key]
+                      "cpu_seconds": ("seconds", "wall time")}[key]
             ax.plot([r["points"] / 1000 for r in rs], [r[second[0]] for r in rs],
                     "s--", color=colours[v], alpha=0.6, label=f"{v}: {second[1]}")
             for r in rs:
