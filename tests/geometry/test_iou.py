@@ -107,9 +107,14 @@ def test_hypothesis_derived_pairs(base, kind, angle):
         b[:, 0] -= a[:, 4] / 3 * s
         b[:, 1] += a[:, 4] / 3 * c
     got = iou_bev_aligned(t64(a), t64(b)).numpy()
-    np.testing.assert_allclose(got, shapely_iou_aligned(a, b), atol=TOL)
-    if kind <= 1:
-        assert np.all(np.abs(got) < 1e-6)
+    # The exact IoU of each construction is known in closed form: touching boxes 0, the
+    # half-size box inside 1/4, the sideways third-of-the-width shift (2/3) / (4/3) = 1/2.
+    # (shapely is not the oracle here: GEOS 3.x returned a whole box as the intersection of
+    # two thin boxes sharing a face — seen for dx 0.1, dy 1.875, heading 2.805.)
+    exact = {0: 0.0, 1: 0.0, 2: 0.25, 3: 0.5}[kind]
+    np.testing.assert_allclose(got, exact, atol=TOL)
+    if kind >= 2:  # away from the degenerate touching cases shapely agrees too
+        np.testing.assert_allclose(got, shapely_iou_aligned(a, b), atol=TOL)
 
 
 # --------------------------------------------------------------------------- hand cases
