@@ -154,10 +154,8 @@ def roiaware_pool3d(
         roi_idx, pt_idx, cell = _inside_pairs(rois, points, size)
     else:
         roi_idx, pt_idx, cell = pairs
-        if roi_idx.numel() and (int(roi_idx.max()) >= rois.shape[0]
-                                or int(pt_idx.max()) >= points.shape[0]
-                                or bool((cell.max(0).values >= torch.tensor(size, device=cell.device)).any())):
-            raise ValueError("pairs do not belong to these rois / points / out_size")
+        _check_pairs(roi_idx, pt_idx, cell, num_rois=rois.shape[0], num_points=points.shape[0],
+                     size=size)
     lin = roi_idx * cells_per_roi + (cell[:, 0] * size[1] + cell[:, 1]) * size[2] + cell[:, 2]
     if max_points_per_voxel is not None:
         lin, pt_idx = _keep_first_points(lin, pt_idx, num_points, max_points_per_voxel)
@@ -336,6 +334,16 @@ def _ragged_arange(counts):
 
 
 # --------------------------------------------------------------------------- validation
+
+
+def _check_pairs(roi_idx, pt_idx, cell, num_rois: int, num_points: int, size) -> None:
+    """Precomputed pairs must index these RoIs, points and grid."""
+    if roi_idx.numel() == 0:
+        return
+    too_big = [int(roi_idx.max()) >= num_rois, int(pt_idx.max()) >= num_points]
+    too_big += [int(cell[:, k].max()) >= size[k] for k in range(3)]
+    if any(too_big):
+        raise ValueError("pairs do not belong to these rois / points / out_size")
 
 
 def _describe(x) -> str:
