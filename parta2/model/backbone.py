@@ -309,8 +309,8 @@ class RPNBackbone2D(nn.Module):
         self.out_channels = sum(cfg.num_upsample_filters)
 
     def forward(self, bev: Tensor) -> Tensor:
-        """(B, C, H8, W8) -> (B, 512, H8, W8), float32 (bf16 autocast inside if configured;
-        channels_last memory format with ``channels_last``)."""
+        """(B, C, H8, W8) -> (B, 512, H8, W8) in the dtype of ``bev`` (bf16 autocast inside if
+        configured; channels_last memory format with ``channels_last``)."""
         if self.cfg.channels_last:
             bev = bev.contiguous(memory_format=torch.channels_last)
         bf16 = self.cfg.bf16_autocast and bev.device.type == "cpu"
@@ -326,4 +326,6 @@ class RPNBackbone2D(nn.Module):
                     x = block(x)
                     ups.append(deblock(x))
             out = torch.cat(ups, dim=1)
-        return out.float()  # channels_last stays so: the anchor head reads it as (B, H, W, C)
+        # back to the input's dtype (bf16 autocast computes in bfloat16); channels_last stays so:
+        # the anchor head reads it as (B, H, W, C)
+        return out.to(bev.dtype)

@@ -166,3 +166,17 @@ def test_rpn_checkpointing_gives_the_same_outputs_and_gradients():
     torch.testing.assert_close(outs[0][1], outs[1][1])
     for a, b in zip(outs[0][2], outs[1][2]):
         torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rpn_output_keeps_the_input_dtype(dtype, bf16):
+    """The RPN hands back its input's dtype (a float64 model stays float64 end to end; the
+    CPU bf16 autocast is internal)."""
+    from parta2.model.backbone import RPNBackbone2D
+    from parta2.model.config import RPNConfig
+
+    small = dict(layer_nums=(1, 1), num_filters=(8, 16), num_upsample_filters=(8, 8))
+    rpn = RPNBackbone2D(6, RPNConfig(**small, bf16_autocast=bf16)).to(dtype).eval()
+    out = rpn(torch.randn(1, 6, 8, 10, dtype=dtype))
+    assert out.dtype == dtype and out.shape == (1, 16, 8, 10)
