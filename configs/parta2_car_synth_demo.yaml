@@ -7,7 +7,14 @@
 #     PartA2 width; DESIGN.md's 512 x 3 doubles the largest weight matrix);
 #   - two jittered copies of every GT box as extra stage-II training RoIs (so stage II learns
 #     from the first step, before stage I proposes well; roi_head.jittered_gt_rois);
-#   - lr 0.003 with a 20-step warm-up, cosine to 0 over the run.
+#   - lr 0.003 with a 20-step warm-up, cosine to 0 over the run;
+#   - no global rotation augmentation (flip and scaling stay): the simulated cars drive along
+#     the road, and in a few hundred steps the rotated copies taught no heading at all (the
+#     proposals came out at one fixed heading); measured: Car 3D AP R40 mod. 4.8 -> 32.4;
+#   - stage-II FC layers without BatchNorm and dropout (fc_norm: false, dropout: 0): with one
+#     frame per batch the BN statistics come from ~64 RoIs of a handful of cars; measured on
+#     fixed stage-I features, jittered-GT refinement (IoU 0.62 before) reached 0.65 after 200
+#     steps without them and 0.60 with them.
 # Derived from parta2_anchor_synth_small.yaml (which keeps the 3 classes and paper defaults).
 description: "Part-A2-anchor, Car only, small synthetic grid (CPU demo budget)"
 data:
@@ -18,6 +25,8 @@ data:
   max_voxels_train: 16000
   max_voxels_test: 40000
   fov_crop: true
+  augment:
+    rotation: false
   sampler:
     sample_groups: {Car: 15}
 model:
@@ -55,6 +64,8 @@ model:
     fg_iou: 0.55
     jittered_gt_rois: 2
     shared_fc: [256, 256, 256]
+    fc_norm: false
+    dropout: 0.0
     score_type: iou
     score_threshold: 0.1
     nms_threshold: 0.01

@@ -289,6 +289,10 @@ class RoIHeadConfig:
         shared_fc: shared FC widths after flattening.
         cls_fc / reg_fc: score and box branch FC widths.
         dropout: dropout of the FC layers.
+        fc_norm: BatchNorm1d in the FC layers (paper / OpenPCDet). ``False`` gives Linear
+            (with bias) + ReLU: with one frame per batch the BN statistics come from the
+            RoIs of one frame, mostly copies of a handful of cars, and slow stage II
+            down (docs/model-stage-two.md).
         roi_per_image: RoIs sampled per frame in training (128).
         fg_fraction: foreground fraction of the sample (0.5, 1:1).
         fg_iou: 3D IoU at/above which a RoI is foreground (box-refined) (0.55).
@@ -331,6 +335,7 @@ class RoIHeadConfig:
     cls_fc: tuple[int, ...] = (256, 256)
     reg_fc: tuple[int, ...] = (256, 256)
     dropout: float = 0.3
+    fc_norm: bool = True
     roi_per_image: int = 128
     fg_fraction: float = 0.5
     fg_iou: float = 0.55

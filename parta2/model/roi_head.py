@@ -214,13 +214,18 @@ class FCAggregation(nn.Module):
         return x.permute(0, 4, 1, 2, 3).reshape(x.shape[0], -1)  # (R, (4+C) * X * Y * Z)
 
 
-def _fc_stack(cin: int, widths: tuple[int, ...], dropout: float, dropout_after: str) -> nn.Sequential:
-    """Linear (no bias) + BN1d + ReLU per width; dropout after every layer but the last
-    (``"between"``, OpenPCDet shared FC) or after the first only (``"first"``, its branches)."""
+def _fc_stack(cin: int, widths: tuple[int, ...], dropout: float, dropout_after: str,
+              norm: bool = True) -> nn.Sequential:
+    """Linear (no bias) + BN1d + ReLU per width (``norm=False``: Linear with bias + ReLU);
+    dropout after every layer but the last (``"between"``, OpenPCDet shared FC) or after the
+    first only (``"first"``, its branches)."""
     layers: list[nn.Module] = []
     c = cin
     for k, w in enumerate(widths):
-        layers += [nn.Linear(c, int(w), bias=False), nn.BatchNorm1d(int(w)), nn.ReLU()]
+        if norm:
+            layers += [nn.Linear(c, int(w), bias=False), nn.BatchNorm1d(int(w)), nn.ReLU()]
+        else:
+            layers += [nn.Linear(c, int(w)), nn.ReLU()]
         c = int(w)
         last = k == len(widths) - 1
         if dropout > 0 and ((dropout_after == "between" and not last) or
@@ -253,10 +258,10 @@ class RoIHead(nn.Module):
                              persistent=False)  # (K, 3)
         self.aggregation = aggregation
         self.shared_fc = _fc_stack(aggregation.out_features, tuple(cfg.shared_fc), cfg.dropout,
-                                   "between")
+                                   "between", cfg.fc_norm)
         c = int(cfg.shared_fc[-1]) if cfg.shared_fc else aggregation.out_features
-        self.score_fc = _fc_stack(c, tuple(cfg.cls_fc), cfg.dropout, "first")
-        self.box_fc = _fc_stack(c, tuple(cfg.reg_fc), cfg.dropout, "first")
+        self.score_fc = _fc_stack(c, tuple(cfg.cls_fc), cfg.dropout, "first", cfg.fc_norm)
+        self.box_fc = _fc_stack(c, tuple(cfg.reg_fc), cfg.dropout, "first", cfg.fc_norm)
         self.score_out = nn.Linear(int(cfg.cls_fc[-1]) if cfg.cls_fc else c, 1)
         self.box_out = nn.Linear(int(cfg.reg_fc[-1]) if cfg.reg_fc else c, 7)
         for m in self.modules():  # OpenPCDet init: xavier FCs, zero biases, small box output

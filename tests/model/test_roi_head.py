@@ -127,6 +127,7 @@ ABLATIONS = {
     "no_part": dict(use_part_supervision=False),
     "cls_score": dict(roi={"score_type": "cls"}),
     "stage_one_only": dict(stage_one_only=True),
+    "fc_no_norm_no_dropout": dict(roi={"fc_norm": False, "dropout": 0.0}),  # the demo's head
 }
 
 
@@ -151,6 +152,13 @@ def test_ablation_builds_and_trains_a_step(name):
         assert model.roi_head.aggregation.out_features == 256 * 343
     if name == "pool_10":
         assert model.roi_head.aggregation.out_features == 256 * 125
+    if name == "fc_no_norm_no_dropout":
+        head = model.roi_head
+        fcs = [head.shared_fc, head.score_fc, head.box_fc]
+        assert not any(isinstance(m, (torch.nn.BatchNorm1d, torch.nn.Dropout))
+                       for fc in fcs for m in fc.modules())
+        assert all(m.bias is not None for fc in fcs for m in fc.modules()
+                   if isinstance(m, torch.nn.Linear))
     model.eval()
     with torch.no_grad():
         assert len(model(tiny_batch(training=False, frames=1))) == 1
