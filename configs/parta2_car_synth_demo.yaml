@@ -11,10 +11,9 @@
 #   - no global rotation augmentation (flip and scaling stay): the simulated cars drive along
 #     the road, and in a few hundred steps the rotated copies taught no heading at all (the
 #     proposals came out at one fixed heading); measured: Car 3D AP R40 mod. 4.8 -> 32.4;
-#   - stage-II FC layers without BatchNorm and dropout (fc_norm: false, dropout: 0): with one
-#     frame per batch the BN statistics come from ~64 RoIs of a handful of cars; measured on
-#     fixed stage-I features, jittered-GT refinement (IoU 0.62 before) reached 0.65 after 200
-#     steps without them and 0.60 with them.
+#   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
+#   features, docs/model-stage-two.md, but the whole demo with it gave Car 3D AP 22.9 against
+#   32.4 without: one run each, within the run-to-run spread; the paper's head stays here.)
 # Derived from parta2_anchor_synth_small.yaml (which keeps the 3 classes and paper defaults).
 description: "Part-A2-anchor, Car only, small synthetic grid (CPU demo budget)"
 data:
@@ -64,8 +63,6 @@ model:
     fg_iou: 0.55
     jittered_gt_rois: 2
     shared_fc: [256, 256, 256]
-    fc_norm: false
-    dropout: 0.0
     score_type: iou
     score_threshold: 0.1
     nms_threshold: 0.01
