@@ -10,10 +10,11 @@
 #   - lr 0.003 with a 20-step warm-up, cosine to 0 over the run;
 #   - no global rotation augmentation (flip and scaling stay): the simulated cars drive along
 #     the road, and in a few hundred steps the rotated copies taught no heading at all (the
-#     proposals came out at one fixed heading); measured: Car 3D AP R40 mod. 4.8 -> 32.4;
+#     proposals came out at one fixed heading); measured: Car 3D AP R40 mod. 4.8 -> 25.9
+#     (`make demo`; 32.4 in a separate `parta2 train` run of the same config);
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
-#   features, docs/model-stage-two.md, but the whole demo with it gave Car 3D AP 22.9 against
-#   32.4 without: one run each, within the run-to-run spread; the paper's head stays here.)
+#   features, docs/model-stage-two.md, but the whole demo with it gave 22.9: within the
+#   run-to-run spread, so the paper's head stays here.)
 # Derived from parta2_anchor_synth_small.yaml (which keeps the 3 classes and paper defaults).
 description: "Part-A2-anchor, Car only, small synthetic grid (CPU demo budget)"
 data:
