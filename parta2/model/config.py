@@ -291,8 +291,9 @@ class RoIHeadConfig:
         dropout: dropout of the FC layers.
         fc_norm: BatchNorm1d in the FC layers (paper / OpenPCDet). ``False`` gives Linear
             (with bias) + ReLU: with one frame per batch the BN statistics come from the
-            RoIs of one frame, mostly copies of a handful of cars, and slow stage II
-            down (docs/model-stage-two.md).
+            RoIs of one frame, mostly copies of a handful of cars; stage II alone then
+            learnt faster without BN and dropout, the whole demo not measurably
+            (docs/model-stage-two.md).
         roi_per_image: RoIs sampled per frame in training (128).
         fg_fraction: foreground fraction of the sample (0.5, 1:1).
         fg_iou: 3D IoU at/above which a RoI is foreground (box-refined) (0.55).
