@@ -100,7 +100,7 @@ class RPNConfig:
         num_upsample_filters: width of each deblock (256, 256) -> concat 512.
         channels_last: run the 2D convs in ``torch.channels_last`` layout.
         bf16_autocast: on the CPU, run the 2D RPN under bf16 autocast (fast on CPUs
-            with AMX / AVX512-bf16, slow without; outputs are cast back to float32).
+            with AMX / AVX512-bf16, slow without; outputs come back in the input's dtype).
             Ignored on CUDA, where the run's own AMP setting (``train.amp``) applies.
         checkpoint: in training, keep only each block's output and recompute the
             block's convolutions in the backward pass (``torch.utils.checkpoint``):

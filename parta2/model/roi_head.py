@@ -222,10 +222,10 @@ def _fc_stack(cin: int, widths: tuple[int, ...], dropout: float, dropout_after: 
     layers: list[nn.Module] = []
     c = cin
     for k, w in enumerate(widths):
+        layers.append(nn.Linear(c, int(w), bias=not norm))
         if norm:
-            layers += [nn.Linear(c, int(w), bias=False), nn.BatchNorm1d(int(w)), nn.ReLU()]
-        else:
-            layers += [nn.Linear(c, int(w)), nn.ReLU()]
+            layers.append(nn.BatchNorm1d(int(w)))
+        layers.append(nn.ReLU())
         c = int(w)
         last = k == len(widths) - 1
         if dropout > 0 and ((dropout_after == "between" and not last) or
