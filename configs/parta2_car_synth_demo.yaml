@@ -8,13 +8,21 @@
 #   - two jittered copies of every GT box as extra stage-II training RoIs (so stage II learns
 #     from the first step, before stage I proposes well; roi_head.jittered_gt_rois);
 #   - lr 0.003 with a 20-step warm-up, cosine to 0 over the run;
-#   - no global rotation augmentation (flip and scaling stay): the simulated cars drive along
-#     the road, and in a few hundred steps the rotated copies taught no heading at all (the
-#     proposals came out at one fixed heading); measured: Car 3D AP R40 mod. 4.8 -> 25.9
-#     (`make demo`; 32.4 in a separate `parta2 train` run of the same config);
+#   - no global rotation and no flip augmentation (scaling stays): the simulated cars drive
+#     along the road in right-hand traffic. With the rotation, a few hundred steps taught no
+#     heading at all (every proposal came out at one heading); with the flip (y -> -y) the
+#     lane no longer tells a car's direction: front and rear, and with them the part
+#     locations x/y, must then come from the car's shape, which 720 steps did not learn;
+#   - AdamW (weight decay 0.01 decoupled from the gradient, as OpenPCDet's adam_onecycle)
+#     instead of Adam with the same decay as an L2 term: the L2 term, rescaled by Adam,
+#     holds back the large, sparsely fed stage-II FC layers.
+#   Measured, Car 3D AP R40 mod. on the demo's val split (one run each unless stated):
+#   rotation + flip + Adam 4.8; flip + Adam 25.9 (`make demo`) and 32.4; flip + AdamW 30.8;
+#   neither + Adam 40.3; neither + AdamW (this config) 48.3 and 55.4 (two seeds);
+#   docs/engine.md, "What limits the demo's AP".
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
-#   features, docs/model-stage-two.md, but the whole demo with it gave 22.9: within the
-#   run-to-run spread, so the paper's head stays here.)
+#   features, docs/model-stage-two.md, but the whole demo with it gave 22.9 vs 25.9 with the
+#   old recipe: within the run-to-run spread, so the paper's head stays here.)
 # Derived from parta2_anchor_synth_small.yaml (which keeps the 3 classes and paper defaults).
 description: "Part-A2-anchor, Car only, small synthetic grid (CPU demo budget)"
 data:
@@ -27,6 +35,7 @@ data:
   fov_crop: true
   augment:
     rotation: false
+    flip: false
   sampler:
     sample_groups: {Car: 15}
 model:
@@ -75,7 +84,7 @@ model:
     rpn_box: 2.0
     rpn_dir: 0.1
 train:
-  optimizer: adam
+  optimizer: adamw
   lr: 0.003
   schedule: cosine
   warmup_steps: 20

@@ -57,7 +57,7 @@ from pathlib import Path
 from typing import Any
 
 from parta2.config import load_yaml
-from parta2.engine.ablate_report import _f, compare, render_markdown, summary  # noqa: F401
+from parta2.engine.ablate_report import compare, format_value, render_markdown, summary  # noqa: F401
 from parta2.engine.ablate_settings import (  # noqa: F401
     ANCHOR_CONFIG,
     CAR,
@@ -196,7 +196,7 @@ def run_ablation(data_root: str | Path, out_dir: str | Path, *, budget: int = 60
         if progress:
             ap = rec["flat"].get(f"{CAR}/AP_R40/3d/moderate")
             print(f"[{i}/{len(chosen)}] {s.name}: Car 3D AP R40 moderate "
-                  f"{_f(ap)}, {_f(rec['train_seconds'])} s training", flush=True)
+                  f"{format_value(ap)}, {format_value(rec['train_seconds'])} s training", flush=True)
         meta["finished"] = i == len(chosen)
         result = write_outputs(out_dir, meta, _with_others(records, out_dir, budget,
                                                            base_config, overrides, n_train))

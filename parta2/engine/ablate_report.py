@@ -51,7 +51,7 @@ def _verdict(ours: float | None, paper: float, noise: float | None, both_zero: b
 def _sentence(c: dict, what: str) -> str:
     p_delta, o_delta, verdict, noise = c["paper_delta"], c["ours_delta"], c["verdict"], c["noise"]
     extra = f" R40, {_d(c['ours_delta_r11'])} R11" if c["ours_delta_r11"] is not None else ""
-    ours = (f"we measure {_f(c['ours_reference'])} -> {_f(c['ours_setting'])} "
+    ours = (f"we measure {format_value(c['ours_reference'])} -> {format_value(c['ours_setting'])} "
             f"({_d(o_delta)}{extra})" if o_delta is not None else "we have no number")
     size = ""
     if verdict == "same direction" and abs(p_delta) > 1e-9:
@@ -139,7 +139,8 @@ def summary(comparisons: list[dict]) -> str:
 # --------------------------------------------------------------------------- the report
 
 
-def _f(v: float | None) -> str:
+def format_value(v: float | None) -> str:
+    """A metric with two decimals, or ``n/a`` when it was not measured."""
     return "n/a" if v is None else f"{v:.2f}"
 
 
@@ -202,7 +203,7 @@ def render_markdown(result: dict) -> str:
             verdict = v05 = "seed spread"
         else:
             p_delta, o_delta, o05, verdict, v05 = "—", "—", "—", "reference", "reference"
-        m = {k: _f(_metric(rec, key)) for k, key in _METRICS.items()}
+        m = {k: format_value(_metric(rec, key)) for k, key in _METRICS.items()}
         lines.append(
             f"| `{name}` | {p_row} | {p_ap} | {p_delta} | {m['3d_r40']} | {m['3d_r11']} "
             f"| {m['3d05_r40']} | {m['bev_r40']} | {m['recall']} / {m['recall05']} "
@@ -212,7 +213,7 @@ def render_markdown(result: dict) -> str:
     lines += [f"- {c['sentence']}" for c in comps] or ["- (no comparison yet)"]
     noise = result.get("noise") or {}
     lines += ["", "Seed spread (|full_seed1 − full|, one pair): "
-              + ", ".join(f"{k} {_f(v)}" for k, v in noise.items()) + "."]
+              + ", ".join(f"{k} {format_value(v)}" for k, v in noise.items()) + "."]
     other = [n for n, r in records.items()
              if any(k.startswith(("Pedestrian/", "Cyclist/")) for k in r.get("flat", {}))]
     if other:
@@ -224,10 +225,10 @@ def render_markdown(result: dict) -> str:
             po = s.paper.other if s is not None and s.paper is not None else {}
             if n == "full":
                 po = FULL_T6.other
-            pc = _f(po["Cyclist"][1]) if "Cyclist" in po else "—"
-            pp = _f(po["Pedestrian"][1]) if "Pedestrian" in po else "—"
-            lines.append(f"| `{n}` | {_f(_metric(records[n], 'Cyclist/AP_R40/3d/moderate'))} | "
-                         f"{_f(_metric(records[n], 'Pedestrian/AP_R40/3d/moderate'))} | {pc} | "
+            pc = format_value(po["Cyclist"][1]) if "Cyclist" in po else "—"
+            pp = format_value(po["Pedestrian"][1]) if "Pedestrian" in po else "—"
+            lines.append(f"| `{n}` | {format_value(_metric(records[n], 'Cyclist/AP_R40/3d/moderate'))} | "
+                         f"{format_value(_metric(records[n], 'Pedestrian/AP_R40/3d/moderate'))} | {pc} | "
                          f"{pp} |")
     lines += ["", "## Cost", "", "| setting | switches | steps | training s | s/step | "
               "eval s/frame | parameters |", "|---|---|---|---|---|---|---|"]
@@ -236,7 +237,7 @@ def render_markdown(result: dict) -> str:
             "free model section" if r.get("variant") == "free" else "—")
         if r.get("variant") == "free" and r.get("overrides"):
             sw = "free model section, " + sw
-        lines.append(f"| `{n}` | {sw} | {r.get('steps')} | {_f(r.get('train_seconds'))} | "
-                     f"{_f(r.get('seconds_per_step'))} | {_f(r.get('seconds_per_frame'))} | "
+        lines.append(f"| `{n}` | {sw} | {r.get('steps')} | {format_value(r.get('train_seconds'))} | "
+                     f"{format_value(r.get('seconds_per_step'))} | {format_value(r.get('seconds_per_frame'))} | "
                      f"{r.get('num_parameters', 'n/a')} |")
     return "\n".join(lines)
