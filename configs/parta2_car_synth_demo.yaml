@@ -14,11 +14,11 @@
 #     lane no longer tells a car's direction: front and rear, and with them the part
 #     locations x/y, must then come from the car's shape, which 720 steps did not learn;
 #   - AdamW (weight decay 0.01 decoupled from the gradient, as OpenPCDet's adam_onecycle)
-#     instead of Adam with the same decay as an L2 term: the L2 term, rescaled by Adam,
-#     holds back the large, sparsely fed stage-II FC layers.
+#     instead of Adam with the same decay as an L2 term (rescaled by Adam per weight): with
+#     the L2 term stage II left its proposals worse than it found them in 720 steps.
 #   Measured, Car 3D AP R40 mod. on the demo's val split (one run each unless stated):
 #   rotation + flip + Adam 4.8; flip + Adam 25.9 (`make demo`) and 32.4; flip + AdamW 30.8;
-#   neither + Adam 40.3; neither + AdamW (this config) 48.3 and 55.4 (two seeds);
+#   neither + Adam 40.3; neither + AdamW (this config) 52.7 (`make demo`), 48.3 and 55.4;
 #   docs/engine.md, "What limits the demo's AP".
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
 #   features, docs/model-stage-two.md, but the whole demo with it gave 22.9 vs 25.9 with the

@@ -43,7 +43,7 @@ class TrainConfig:
             ``torch.optim.Adam``) or ``adamw`` (decoupled decay; what
             OpenPCDet's ``adam_onecycle`` does).
         lr: peak learning rate (paper 0.001; OpenPCDet one-cycle 0.01).
-        weight_decay: paper silent; OpenPCDet 0.01.
+        weight_decay: paper silent; OpenPCDet 0.01, decoupled (``adamw`` here).
         betas: Adam (beta1, beta2); OpenPCDet (0.9, 0.99). With ``onecycle``
             beta1 cycles between ``onecycle_moms`` instead.
         schedule: ``cosine`` (paper: cosine annealing from ``lr`` to
