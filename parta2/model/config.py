@@ -281,6 +281,11 @@ class RoIHeadConfig:
         pool_size: RoI-aware pooling grid (Lx, Ly, Lz) (14^3).
         pool_max_points_per_voxel: cap of points per RoI voxel (OpenPCDet 128).
         fixed_size_pooling: ablation (paper Table 3), see module docstring.
+        pool_extra_width: metres added to the pooled box's (dx, dy, dz), centre and
+            heading kept (``geometry.enlarge_boxes``); (0, 0, 0) pools in the RoI itself
+            (paper, OpenPCDet). Enlarged, stage II also sees the points just outside the
+            RoI: the ground below it and the rest of a car longer than its proposal.
+            Targets and decoding stay relative to the RoI.
         aggregation: ``"sparse_conv"`` (paper) or ``"fc"`` (Table 4 ablation).
         part_channels: SubM widths of the part branch (4 -> 64 -> 64).
         feature_channels: SubM widths of the feature branch (C -> 64 -> 64).
@@ -327,6 +332,7 @@ class RoIHeadConfig:
     pool_size: tuple[int, int, int] = (14, 14, 14)
     pool_max_points_per_voxel: int = 128
     fixed_size_pooling: bool = False
+    pool_extra_width: tuple[float, float, float] = (0.0, 0.0, 0.0)
     aggregation: Literal["sparse_conv", "fc"] = "sparse_conv"
     part_channels: tuple[int, ...] = (64, 64)
     feature_channels: tuple[int, ...] = (64, 64)
@@ -372,6 +378,8 @@ class RoIHeadConfig:
             raise ValueError("roi_head.jittered_gt_rois and gt_roi_jitter must be >= 0")
         if self.roi_per_image < 1 or self.max_detections < 1:
             raise ValueError("roi_head.roi_per_image and max_detections must be >= 1")
+        if len(self.pool_extra_width) != 3 or any(float(v) < 0 for v in self.pool_extra_width):
+            raise ValueError("roi_head.pool_extra_width must be three metres >= 0 (dx, dy, dz)")
 
 
 @dataclass

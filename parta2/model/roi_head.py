@@ -49,7 +49,7 @@ import torch
 from torch import Tensor, nn
 
 from parta2 import sparse as sp
-from parta2.geometry import nms_bev_multiclass
+from parta2.geometry import enlarge_boxes, nms_bev_multiclass
 from parta2.model.backbone import NormConfig, subm
 from parta2.model.config import LossWeights, ModelConfig, RoIHeadConfig
 from parta2.model.roi_coder import decode_refinement
@@ -274,11 +274,15 @@ class RoIHead(nn.Module):
     # ------------------------------------------------------------------ predict
 
     def pool_boxes(self, rois: Tensor, roi_labels: Tensor) -> Tensor:
-        """The boxes the RoIs are pooled in: themselves, or class-mean-sized (fixed-size pooling)."""
-        if not self.cfg.fixed_size_pooling:
-            return rois
-        sizes = self.class_sizes.to(rois.dtype)[(roi_labels - 1).clamp(min=0)]  # (R, 3)
-        return torch.cat([rois[:, :3], sizes, rois[:, 6:7]], dim=1)
+        """The boxes the RoIs are pooled in: themselves, or class-mean-sized (fixed-size
+        pooling), enlarged by ``pool_extra_width``."""
+        boxes = rois
+        if self.cfg.fixed_size_pooling:
+            sizes = self.class_sizes.to(rois.dtype)[(roi_labels - 1).clamp(min=0)]  # (R, 3)
+            boxes = torch.cat([rois[:, :3], sizes, rois[:, 6:7]], dim=1)
+        if any(e != 0 for e in self.cfg.pool_extra_width):
+            boxes = enlarge_boxes(boxes, tuple(float(e) for e in self.cfg.pool_extra_width))
+        return boxes
 
     def predict(self, points: PointOutputs, rois: Tensor, roi_labels: Tensor, roi_batch: Tensor,
                 batch_size: int) -> RoIPredictions:

@@ -10,7 +10,7 @@ import torch
 from model_testkit import CLASSES, CONFIGS, TINY_RANGE, car, make_batch, person, surface_frame
 
 from parta2.config import from_dict, load_yaml
-from parta2.geometry import iou_bev
+from parta2.geometry import enlarge_boxes, iou_bev
 from parta2.model.config import ModelConfig, RoIHeadConfig
 from parta2.model.parta2 import build_model
 from parta2.model.roi_coder import to_canonical
@@ -120,6 +120,7 @@ def test_nan_input_gives_no_detections():
 
 ABLATIONS = {
     "fixed_size_pooling": dict(roi={"fixed_size_pooling": True}),
+    "pool_extra_width": dict(roi={"pool_extra_width": [0.8, 0.4, 0.4]}),
     "fc_7": dict(roi={"aggregation": "fc", "pool_size": [7, 7, 7]}),  # Table 4 row 1
     "sparse_7_no_down": dict(roi={"pool_size": [7, 7, 7], "downsample": False}),  # Table 4 row 2
     "pool_6": dict(roi={"pool_size": [6, 6, 6]}),
@@ -225,6 +226,29 @@ def test_fixed_size_pooling_uses_the_class_mean_size():
     boxes = model.roi_head.pool_boxes(rois, torch.tensor([1, 3]))
     expect = torch.tensor([[1.0, 2.0, 3.0, 3.9, 1.6, 1.56, 0.4], [4.0, 0, 0, 1.76, 0.6, 1.73, -1.0]])
     assert torch.allclose(boxes, expect)
+
+
+def test_pool_extra_width_enlarges_the_pooled_box_not_the_roi():
+    model = build_model(full_config("anchor", roi={"pool_extra_width": [0.8, 0.4, 0.2]}), CLASSES)
+    rois = torch.tensor([[1.0, 2.0, 3.0, 4.0, 2.0, 1.5, 0.4]])
+    boxes = model.roi_head.pool_boxes(rois, torch.tensor([1]))
+    assert torch.allclose(boxes, torch.tensor([[1.0, 2.0, 3.0, 4.8, 2.4, 1.7, 0.4]]))
+    assert torch.equal(rois, torch.tensor([[1.0, 2.0, 3.0, 4.0, 2.0, 1.5, 0.4]]))  # untouched
+    fixed = build_model(full_config("anchor", roi={"fixed_size_pooling": True,
+                                                   "pool_extra_width": [0.8, 0.4, 0.2]}), CLASSES)
+    assert torch.allclose(fixed.roi_head.pool_boxes(rois, torch.tensor([1])),
+                          torch.tensor([[1.0, 2.0, 3.0, 4.7, 2.0, 1.76, 0.4]]))
+    # a point 0.3 m beyond the RoI's front face: outside the RoI, inside the enlarged box
+    part = torch.full((2, 3), 0.5)
+    pts = PointOutputs(batch_idx=torch.zeros(2, dtype=torch.long),
+                       coords=torch.tensor([[-1.0, 0.3, 0.3], [2.3, 0.3, 0.3]]),
+                       features=torch.ones(2, 16), seg_logits=torch.zeros(2, 1), part_logits=part,
+                       seg_scores=torch.ones(2), part_locs=part)
+    roi = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
+    cfg = RoIHeadConfig(pool_size=(2, 2, 2))
+    plain = pool_rois(pts, roi, torch.tensor([0]), 1, cfg, use_part=True)
+    wide = pool_rois(pts, enlarge_boxes(roi, (0.8, 0.4, 0.2)), torch.tensor([0]), 1, cfg, use_part=True)
+    assert int(plain.occupied.sum()) == 1 and int(wide.occupied.sum()) == 2
 
 
 def test_postprocess_threshold_class_aware_nms_and_cap():

@@ -158,7 +158,9 @@ def test_gt_boxes_become_rois_when_asked():
     assert torch.allclose(t.iou, torch.ones(8)) and t.roi_labels.tolist() == [2] * 8
 
 
-@pytest.mark.parametrize("bad", [dict(pool_size=(7, 7, 7)), dict(score_iou_lo=0.8)])
+@pytest.mark.parametrize("bad", [dict(pool_size=(7, 7, 7)), dict(score_iou_lo=0.8),
+                                 dict(pool_extra_width=(0.5, -0.1, 0.0)),
+                                 dict(pool_extra_width=(0.5, 0.5))])
 def test_config_rejects_inconsistent_settings(bad):
     with pytest.raises(ValueError):
         RoIHeadConfig(**bad)
