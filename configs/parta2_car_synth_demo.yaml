@@ -16,9 +16,14 @@
 #   - AdamW (weight decay 0.01 decoupled from the gradient, as OpenPCDet's adam_onecycle)
 #     instead of Adam with the same decay as an L2 term (rescaled by Adam per weight): with
 #     the L2 term stage II left its proposals worse than it found them in 720 steps.
+#   - each RoI pooled in a box 1.6 m longer, 0.8 m wider and 0.8 m taller than itself
+#     (roi_head.pool_extra_width; the paper pools in the RoI itself): stage II then sees the
+#     ground under the car and the points of a car sticking out of its proposal.
 #   Measured, Car 3D AP R40 mod. on the demo's val split (one run each unless stated):
 #   rotation + flip + Adam 4.8; flip + Adam 25.9 (`make demo`) and 32.4; flip + AdamW 30.8;
-#   neither + Adam 40.3; neither + AdamW (this config) 52.7 (`make demo`), 48.3 and 55.4;
+#   neither + Adam 40.3; neither + AdamW 52.7 (`make demo`), 48.3 and 55.4 (seeds 0, 1);
+#   + pooling box enlarged by [0.8, 0.4, 0.4] 59.1 / 64.6, [1.2, 0.6, 0.6] 62.0 (seed 0),
+#   [1.6, 0.8, 0.8] (this config) 67.2 / 64.3, [2.4, 1.2, 1.2] 66.0 (seed 0);
 #   docs/engine.md, "What limits the demo's AP".
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
 #   features, docs/model-stage-two.md, but the whole demo with it gave 22.9 vs 25.9 with the
@@ -68,6 +73,7 @@ model:
     test: {pre_max: 9000, post_max: 100, iou_threshold: 0.7}
   roi_head:
     pool_size: [14, 14, 14]
+    pool_extra_width: [1.6, 0.8, 0.8]
     roi_per_image: 64
     fg_fraction: 0.5
     fg_iou: 0.55
