@@ -31,6 +31,11 @@ Fixed-size pooling (paper Table 3 (a), PointRCNN-like): every RoI is pooled with
 box of its class's mean size (anchor sizes / ``free_head.mean_sizes``) at its own
 centre and heading; targets and decoding still use the RoI itself.
 
+``pool_extra_width`` (dx, dy, dz) enlarges the pooled box (the RoI, or its fixed-size
+version) by that many metres per side length, centre and heading kept: the grid then
+also covers the ground under the object and the points just outside the RoI. Zero
+(the paper) by default; targets and decoding again use the RoI.
+
 Training (``forward`` in train mode): sample RoIs (:mod:`parta2.model.roi_sampler`),
 predict, :func:`~parta2.model.roi_losses.roi_losses` -> ``Losses(roi_score, roi_box,
 roi_corner)`` (weighted by ``loss.roi_*``). Eval: every valid test proposal is scored
