@@ -23,7 +23,7 @@
 #   rotation + flip + Adam 4.8; flip + Adam 25.9 (`make demo`) and 32.4; flip + AdamW 30.8;
 #   neither + Adam 40.3; neither + AdamW 52.7 (`make demo`), 48.3 and 55.4 (seeds 0, 1);
 #   + pooling box enlarged by [0.8, 0.4, 0.4] 59.1 / 64.6, [1.2, 0.6, 0.6] 62.0 (seed 0),
-#   [1.6, 0.8, 0.8] (this config) 67.2 / 64.3, [2.4, 1.2, 1.2] 66.0 (seed 0);
+#   [1.6, 0.8, 0.8] (this config) 65.2 (`make demo`), 67.2 / 64.3, [2.4, 1.2, 1.2] 66.0 (seed 0);
 #   docs/engine.md, "What limits the demo's AP".
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
 #   features, docs/model-stage-two.md, but the whole demo with it gave 22.9 vs 25.9 with the
