@@ -286,7 +286,7 @@ class RoIHead(nn.Module):
             sizes = self.class_sizes.to(rois.dtype)[(roi_labels - 1).clamp(min=0)]  # (R, 3)
             boxes = torch.cat([rois[:, :3], sizes, rois[:, 6:7]], dim=1)
         if any(e != 0 for e in self.cfg.pool_extra_width):
-            boxes = enlarge_boxes(boxes, tuple(float(e) for e in self.cfg.pool_extra_width))
+            boxes = enlarge_boxes(boxes, self.cfg.pool_extra_width)
         return boxes
 
     def predict(self, points: PointOutputs, rois: Tensor, roi_labels: Tensor, roi_batch: Tensor,

@@ -10,7 +10,7 @@ import torch
 from model_testkit import CLASSES, CONFIGS, TINY_RANGE, car, make_batch, person, surface_frame
 
 from parta2.config import from_dict, load_yaml
-from parta2.geometry import enlarge_boxes, iou_bev
+from parta2.geometry import iou_bev
 from parta2.model.config import ModelConfig, RoIHeadConfig
 from parta2.model.parta2 import build_model
 from parta2.model.roi_coder import to_canonical
@@ -247,7 +247,8 @@ def test_pool_extra_width_enlarges_the_pooled_box_not_the_roi():
     roi = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
     cfg = RoIHeadConfig(pool_size=(2, 2, 2))
     plain = pool_rois(pts, roi, torch.tensor([0]), 1, cfg, use_part=True)
-    wide = pool_rois(pts, enlarge_boxes(roi, (0.8, 0.4, 0.2)), torch.tensor([0]), 1, cfg, use_part=True)
+    wide = pool_rois(pts, model.roi_head.pool_boxes(roi, torch.tensor([1])), torch.tensor([0]), 1, cfg,
+                     use_part=True)
     assert int(plain.occupied.sum()) == 1 and int(wide.occupied.sum()) == 2
 
 
