@@ -198,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--budget", type=int, default=600, help="training iterations per setting")
     s.add_argument("--config", default=None, help="base config (default: the small synthetic one)")
     s.add_argument("--settings", default=None, help="comma-separated subset of setting names")
+    s.add_argument("--seeds", default=None, metavar="K,K,...",
+                   help="train every setting once per train.seed (e.g. 0,1): mean of paired "
+                        "differences, runs/<setting>_seed<k> for the extra seeds")
     s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     s.set_defaults(func=cmd_ablate)
 

@@ -28,7 +28,10 @@ scoring. Every comparison is a pair (setting, reference) of the same table, and
 the verdict compares our difference with the paper's. ``full_seed1`` is the
 reference trained with ``train.seed=1``: its difference to ``full`` is the
 seed-to-seed spread (one pair — a crude yardstick) under which a difference is
-called "within noise".
+called "within noise". ``--seeds 0,1`` trains every chosen setting once per seed
+(``runs/<setting>_seed<k>`` for the seeds other than the config's ``train.seed``; ``full``
+at seed 1 is ``full_seed1``): each comparison is then the mean of the per-seed pairs,
+and a sign that differs between seeds counts as noise (``ablate_report``).
 
 Budget. ``train.epochs`` is set to the fewest epochs holding ``budget`` steps and
 training stops after exactly ``budget`` steps (``train(max_steps=...)``), so the
@@ -57,8 +60,15 @@ from pathlib import Path
 from typing import Any
 
 from parta2.config import load_yaml
-from parta2.engine.ablate_report import compare, format_value, render_markdown, summary  # noqa: F401
+from parta2.engine.ablate_report import (  # noqa: F401
+    compare,
+    format_value,
+    render_markdown,
+    split_seed,
+    summary,
+)
 from parta2.engine.ablate_settings import (  # noqa: F401
+    _BY_NAME,
     ANCHOR_CONFIG,
     CAR,
     DEFAULT_SETTINGS,
@@ -166,65 +176,111 @@ def run_setting(setting: Setting, cfg, data_root: Path, run_dir: Path, budget: i
     return record
 
 
+def _seed_override(seed: int) -> str:
+    return f"train.seed={seed}"
+
+
+def _pins_seed(setting: Setting) -> bool:
+    return any(o.startswith("train.seed=") for o in setting.overrides)
+
+
+def _jobs(chosen: list[Setting], seeds: list[int] | None, base_seed: int) -> list[tuple[str, Setting, int | None]]:
+    """(record key, setting, seed override or None) of every run, without repeats."""
+    jobs: dict[str, tuple[str, Setting, int | None]] = {}
+    for s in chosen:
+        for k in (seeds or [base_seed]):
+            if k == base_seed or _pins_seed(s):
+                jobs.setdefault(s.name, (s.name, s, None))
+            else:
+                key = f"{s.name}_seed{k}"
+                jobs.setdefault(key, (key, s, k))
+    return list(jobs.values())
+
+
 def run_ablation(data_root: str | Path, out_dir: str | Path, *, budget: int = 600,
                  base_config: str | Path | None = None, settings: str | list[str] | None = None,
-                 overrides: list[str] | tuple[str, ...] = (), device: str | None = None,
-                 components=None, progress: bool = True, command: str = "") -> dict:
+                 overrides: list[str] | tuple[str, ...] = (), seeds: list[int] | None = None,
+                 device: str | None = None, components=None, progress: bool = True,
+                 command: str = "") -> dict:
     """Train and evaluate each setting, then write ``ablation.json`` / ``ablation.md`` (module doc).
 
+    Args:
+        seeds: ``train.seed`` values to train every setting with (None: the config's only);
+            a setting that pins its own seed (``full_seed1``) runs once.
+
     Returns:
-        the ``ablation.json`` content: ``{"meta", "settings": {name: record}, "comparisons",
-        "noise"}``.
+        the ``ablation.json`` content: ``{"meta", "settings": {key: record}, "comparisons",
+        "noise"}``; keys are setting names and ``<name>_seed<k>`` for the replicates.
     """
     if budget < 1:
         raise ConfigError(f"--budget must be >= 1, got {budget}")
+    if seeds is not None and (not seeds or any(k < 0 for k in seeds)):
+        raise ConfigError(f"--seeds must be non-negative integers, got {seeds}")
     data_root, out_dir = Path(data_root), Path(out_dir)
     chosen = select_settings(settings)
     n_train = _train_frames(data_root)
-    configs = {s.name: setting_config(s, base_config, overrides, budget, n_train) for s in chosen}
+    first = setting_config(chosen[0], base_config, overrides, budget, n_train)
+    jobs = _jobs(chosen, seeds, first.train.seed)
+    configs = {key: setting_config(s, base_config, list(overrides)
+                                   + ([_seed_override(k)] if k is not None else []), budget, n_train)
+               for key, s, k in jobs}
     out_dir.mkdir(parents=True, exist_ok=True)
-    first = configs[chosen[0].name]
     meta = _meta(data_root, budget, base_config, overrides, first, n_train, command)
+    meta["seeds"] = list(seeds) if seeds else [first.train.seed]
     records: dict[str, dict] = {}
     result: dict = {}
-    for i, s in enumerate(chosen, 1):
+    for i, (key, s, _) in enumerate(jobs, 1):
         if progress:
-            print(f"[{i}/{len(chosen)}] {s.name}: {s.description} ({budget} steps)", flush=True)
-        rec = run_setting(s, configs[s.name], data_root, out_dir / "runs" / s.name, budget,
+            print(f"[{i}/{len(jobs)}] {key}: {s.description} ({budget} steps)", flush=True)
+        rec = run_setting(s, configs[key], data_root, out_dir / "runs" / key, budget,
                           device=device, components=components, progress=progress)
-        records[s.name] = rec
+        rec["name"] = key
+        records[key] = rec
         if progress:
             ap = rec["flat"].get(f"{CAR}/AP_R40/3d/moderate")
-            print(f"[{i}/{len(chosen)}] {s.name}: Car 3D AP R40 moderate "
+            print(f"[{i}/{len(jobs)}] {key}: Car 3D AP R40 moderate "
                   f"{format_value(ap)}, {format_value(rec['train_seconds'])} s training", flush=True)
-        meta["finished"] = i == len(chosen)
+        meta["finished"] = i == len(jobs)
         result = write_outputs(out_dir, meta, _with_others(records, out_dir, budget,
                                                            base_config, overrides, n_train))
     return result
 
 
+def _table_order(key: str) -> tuple[int, int]:
+    base, suffix = split_seed(key)
+    names = [s.name for s in SETTINGS]
+    return names.index(base) if base in names else len(names), (
+        int(suffix[len("_seed"):]) if suffix else -1)
+
+
 def _with_others(records: dict[str, dict], out_dir: Path, budget: int, base_config,
                  overrides, n_train: int) -> dict[str, dict]:
-    """``records`` plus the finished records of other settings in ``OUT/runs`` with the same
-    budget and config (another ``parta2 ablate`` into the same ``OUT``), in table order."""
+    """``records`` plus the finished records of other runs in ``OUT/runs`` (settings and
+    their ``_seed<k>`` replicates) with the same budget and config (another ``parta2
+    ablate`` into the same ``OUT``), in table order: by setting, then seed."""
     from parta2.engine.config import config_to_dict
 
-    merged = {}
-    for s in SETTINGS:
-        if s.name in records:
-            merged[s.name] = records[s.name]
+    merged = dict(records)
+    runs = out_dir / "runs"
+    for path in sorted(runs.glob("*/ablation_record.json")) if runs.is_dir() else []:
+        key = path.parent.name
+        if key in merged:
             continue
-        path = out_dir / "runs" / s.name / "ablation_record.json"
-        if not path.is_file():
+        base, suffix = split_seed(key)
+        if key in _BY_NAME:
+            setting, extra = _BY_NAME[key], []
+        elif suffix and base in _BY_NAME:
+            setting, extra = _BY_NAME[base], [_seed_override(int(suffix[len("_seed"):]))]
+        else:
             continue
         rec = json.loads(path.read_text())
         try:
-            cfg = setting_config(s, base_config, overrides, budget, n_train)
+            cfg = setting_config(setting, base_config, list(overrides) + extra, budget, n_train)
         except ConfigError:
             continue
         if rec.get("budget") == budget and rec.get("config") == _plain(config_to_dict(cfg)):
-            merged[s.name] = rec
-    return merged
+            merged[key] = dict(rec, name=key)
+    return {k: merged[k] for k in sorted(merged, key=_table_order)}
 
 
 def write_outputs(out_dir: Path, meta: dict, records: dict[str, dict]) -> dict:
@@ -266,6 +322,15 @@ def _meta(data_root: Path, budget: int, base_config, overrides, cfg, n_train: in
 # --------------------------------------------------------------------------- comparing
 
 
+def _parse_seeds(text: str | None) -> list[int] | None:
+    if text is None or not text.strip():
+        return None
+    try:
+        return [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ConfigError(f"--seeds: expected comma-separated integers, got {text!r}") from None
+
+
 def ablate_from_args(args) -> int:
     """``parta2 ablate`` (see ``parta2.cli``)."""
     import shlex
@@ -274,6 +339,7 @@ def ablate_from_args(args) -> int:
     result = run_ablation(
         Path(args.data), Path(args.out), budget=int(args.budget), base_config=args.config,
         settings=args.settings, overrides=list(args.overrides or []),
+        seeds=_parse_seeds(getattr(args, "seeds", None)),
         device=getattr(args, "device", None),
         command="parta2 " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
     )

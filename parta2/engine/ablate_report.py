@@ -6,11 +6,18 @@ difference on each metric and the paper's on the same quantity, and gives a verd
 ``full`` vs ``full_seed1``, or why nothing can be compared); :func:`render_markdown`
 writes ``ablation.md`` from ``ablation.json``'s content. No training here: see
 ``parta2.engine.ablate``.
+
+Seed replicates. A record keyed ``<setting>_seed<k>`` (``parta2 ablate --seeds``) is
+that setting trained with ``train.seed=k``; it is paired with its reference at the same
+seed (``fc_seed1`` with ``full_seed1``, ``stage1_no_part_seed1`` with ``stage1_seed1``).
+A comparison then takes the mean of the paired differences, and a verdict needs every
+pair to move the same way; the spread is the range of ``full`` over its seeds.
 """
 
 from __future__ import annotations
 
 import math
+import re
 
 from parta2.engine.ablate_settings import _BY_NAME, CAR, FULL_T6, SETTINGS, PaperRow
 
@@ -34,15 +41,39 @@ _METRICS = {  # name in the comparisons -> flat metric key
 _OTHERS = ("Cyclist", "Pedestrian")
 #: signal-carrying verdicts (the others say why there is nothing to compare)
 _MEASURED = ("same direction", "opposite direction", "within noise")
+_SEED_SUFFIX = re.compile(r"^(?P<base>.+)_seed(?P<seed>\d+)$")
 
 
-def _verdict(ours: float | None, paper: float, noise: float | None, both_zero: bool) -> str:
+def split_seed(key: str) -> tuple[str, str]:
+    """(setting name, seed suffix) of a record key.
+
+    ``"fc_seed1"`` -> ``("fc", "_seed1")``; ``"full_seed1"`` -> ``("full", "_seed1")`` (the
+    registered replicate is the reference at seed 1); ``"fc"`` -> ``("fc", "")``.
+    """
+    m = _SEED_SUFFIX.match(key)
+    if m and m["base"] in _BY_NAME:
+        return m["base"], f"_seed{m['seed']}"
+    return key, ""
+
+
+def _suffix_order(suffix: str) -> int:
+    return -1 if not suffix else int(suffix[len("_seed"):])
+
+
+def _mean(values: list[float]) -> float:
+    return sum(values) / len(values)
+
+
+def _verdict(ours: float | None, paper: float, noise: float | None, both_zero: bool,
+             per_seed: tuple[float, ...] = ()) -> str:
     if ours is None:
         return "not measured"
     if both_zero:
         return "no signal (both 0)"
     if noise is not None and abs(ours) <= noise:
         return "within noise"
+    if len({d > 0 for d in per_seed if d != 0.0}) > 1:
+        return "within noise"  # the seeds disagree on the sign
     if abs(paper) < 1e-9:
         return "paper: no change; ours moves"
     return "same direction" if (ours > 0) == (paper > 0) else "opposite direction"
@@ -51,6 +82,10 @@ def _verdict(ours: float | None, paper: float, noise: float | None, both_zero: b
 def _sentence(c: dict, what: str) -> str:
     p_delta, o_delta, verdict, noise = c["paper_delta"], c["ours_delta"], c["verdict"], c["noise"]
     extra = f" R40, {_d(c['ours_delta_r11'])} R11" if c["ours_delta_r11"] is not None else ""
+    seeds = c.get("ours_deltas") or []
+    if len(seeds) > 1:
+        extra += (f"; mean of {len(seeds)} seeds, per seed "
+                  + ", ".join(_d(d) for d in seeds))
     ours = (f"we measure {format_value(c['ours_reference'])} -> {format_value(c['ours_setting'])} "
             f"({_d(o_delta)}{extra})" if o_delta is not None else "we have no number")
     size = ""
@@ -89,35 +124,52 @@ def compare(records: dict[str, dict]) -> tuple[list[dict], dict]:
     (IoU 0.7 and 0.5) where the paper gives recall (Tables 6/1, 7); Cyclist and
     Pedestrian 3D AP where it gives them (Table 6).
 
+    Args:
+        records: by key: a setting's name, or ``<name>_seed<k>`` for its seed replicates
+            (module doc).
+
     Returns:
         (comparisons, noise): one dict per compared quantity with the paper's and our
-        values, differences (ours: R40; also R11 for AP), a verdict and a sentence;
-        ``noise`` the absolute ``full_seed1 - full`` difference of each quantity's R40
-        number (None without the replicate or the number).
+        values, differences (ours: R40, the mean over the seeds with both runs; also
+        R11), the per-seed differences (``ours_deltas``, base seed first), a verdict and a
+        sentence; ``noise`` the range of each quantity's R40 number over ``full``'s seeds
+        (``|full_seed1 - full|`` for two; None with fewer than two or no number).
     """
-    full, rep = records.get("full"), records.get("full_seed1")
+    by_setting: dict[str, dict[str, dict]] = {}
+    for key, rec in records.items():
+        base, suffix = split_seed(key)
+        by_setting.setdefault(base, {})[suffix] = rec
+    fulls = list(by_setting.get("full", {}).values())
     noise: dict[str, float | None] = {}
     out: list[dict] = []
     for s in SETTINGS:
-        if s.name not in records or s.paper is None or s.reference is None:
+        if s.name not in by_setting or s.paper is None or s.reference is None:
             continue
-        ref, rec = records.get(s.reference), records[s.name]
+        runs, refs = by_setting[s.name], by_setting.get(s.reference, {})
+        pairs = [(refs.get(x), runs[x]) for x in sorted(runs, key=_suffix_order)
+                 if x in refs or x == ""] or [(None, next(iter(runs.values())))]
         what = f"{s.name} vs {s.reference} ({s.paper.table})"
         for label, qty, p_ref, p_set, key, key11 in _quantities(s.paper, s.paper_reference):
             if qty not in noise:
-                a, b = _metric(full, key), _metric(rep, key)
-                noise[qty] = abs(b - a) if a is not None and b is not None else None
-            a, b = _metric(ref, key), _metric(rec, key)
-            a11, b11 = (_metric(ref, key11), _metric(rec, key11)) if key11 else (None, None)
-            delta = b - a if a is not None and b is not None else None
+                vals = [v for v in (_metric(r, key) for r in fulls) if v is not None]
+                noise[qty] = max(vals) - min(vals) if len(vals) > 1 else None
+            got = [(_metric(ref, key), _metric(rec, key)) for ref, rec in pairs]
+            got = [(a, b) for a, b in got if a is not None and b is not None]
+            got11 = [(_metric(ref, key11), _metric(rec, key11)) for ref, rec in pairs] if key11 else []
+            got11 = [(a, b) for a, b in got11 if a is not None and b is not None]
+            deltas = [b - a for a, b in got]
+            a = _mean([x for x, _ in got]) if got else _metric(pairs[0][0], key)
+            b = _mean([y for _, y in got]) if got else _metric(pairs[0][1], key)
+            delta = _mean(deltas) if deltas else None
+            both_zero = bool(got) and all(x == 0.0 and y == 0.0 for x, y in got)
             c = {
                 "setting": s.name, "reference": s.reference, "table": s.paper.table,
                 "quantity": qty, "label": label, "metric": key, "paper_reference": p_ref,
                 "paper_setting": p_set, "paper_delta": p_set - p_ref, "ours_reference": a,
-                "ours_setting": b, "ours_delta": delta,
-                "ours_delta_r11": b11 - a11 if a11 is not None and b11 is not None else None,
+                "ours_setting": b, "ours_delta": delta, "ours_deltas": deltas,
+                "ours_delta_r11": _mean([y - x for x, y in got11]) if got11 else None,
                 "noise": noise[qty],
-                "verdict": _verdict(delta, p_set - p_ref, noise[qty], a == 0.0 and b == 0.0),
+                "verdict": _verdict(delta, p_set - p_ref, noise[qty], both_zero, tuple(deltas)),
             }
             c["sentence"] = _sentence(c, what)
             out.append(c)
@@ -160,6 +212,8 @@ def render_markdown(result: dict) -> str:
         f"Data `{meta['data']}` ({meta['train_frames']} train / {meta['val_frames']} val frames); "
         f"{meta['budget']} training steps per setting (batch {meta['batch_size']}, seed "
         f"{meta['seed']}"
+        + (f"; replicates with `--seeds {','.join(str(k) for k in meta['seeds'])}`"
+           if len(meta.get("seeds") or []) > 1 else "")
         + (f"; the cosine lr schedule spans {sched} steps, training stops at the budget"
            if sched and sched != meta["budget"] else "")
         + f"); base config `{meta['base_config']}`"
@@ -174,7 +228,9 @@ def render_markdown(result: dict) -> str:
         "recall is the stage-I proposal recall with 100 RoIs at 3D IoU 0.7 / 0.5. Δ is "
         "setting − reference of the same table; a verdict compares the sign of our Δ (R40) "
         "with the paper's Δ (at 0.7), \"within noise\" when |Δ| is at most the seed spread "
-        "(|full_seed1 − full|).",
+        "(the range of `full` over its seeds, |full_seed1 − full| for two) or when the seeds "
+        "disagree on its sign. A `_seed<k>` row is that setting at `train.seed=k`, compared "
+        "with its reference at the same seed; the setting's own row then gives the mean Δ.",
         "",
         "| setting | paper row | paper Car 3D mod | paper Δ | ours 3D mod R40 | R11 "
         "| 3D mod @0.5 R40 | BEV mod R40 | recall@100 0.7 / 0.5 | ours Δ R40 (R11) | Δ @0.5 "
@@ -182,25 +238,35 @@ def render_markdown(result: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, rec in records.items():
-        s = _BY_NAME.get(name)
-        c, c05 = car.get(name), car05.get(name)
+        base, suffix = split_seed(name)
+        s = _BY_NAME.get(base)
+        c, c05 = car.get(base), car05.get(base)
         paper = s.paper if s is not None else None
         p_row = f"{paper.table}: {paper.row}" if paper else "—"
         p_ap = f"{paper.car_3d[1]:.2f}" if paper else "—"
-        if c is not None:
+
+        def diff(key, rec=rec, other=None):
+            a, b = _metric(other, key), _metric(rec, key)
+            return _d(b - a) if a is not None and b is not None else "n/a"
+
+        if c is not None and not suffix:
+            n = len(c["ours_deltas"])
             p_delta = _d(c["paper_delta"])
-            o_delta = f"{_d(c['ours_delta'])} ({_d(c['ours_delta_r11'])})"
+            o_delta = (f"{_d(c['ours_delta'])} ({_d(c['ours_delta_r11'])})"
+                       + (f", mean of {n} seeds" if n > 1 else ""))
             o05 = _d(c05["ours_delta"]) if c05 else "n/a"
             verdict, v05 = c["verdict"], c05["verdict"] if c05 else "n/a"
-        elif name == "full_seed1":
+        elif suffix and base == "full":
             full = records.get("full")
-
-            def spread(key, rec=rec, full=full):
-                a, b = _metric(full, key), _metric(rec, key)
-                return _d(b - a) if a is not None and b is not None else "n/a"
-
-            p_delta, o_delta, o05 = "—", spread(_METRICS["3d_r40"]), spread(_METRICS["3d05_r40"])
+            p_delta = "—"
+            o_delta, o05 = diff(_METRICS["3d_r40"], other=full), diff(_METRICS["3d05_r40"], other=full)
             verdict = v05 = "seed spread"
+        elif suffix and s is not None and s.reference is not None:
+            ref = records.get(s.reference + suffix)
+            p_delta = _d(c["paper_delta"]) if c is not None else "—"
+            o_delta, o05 = diff(_METRICS["3d_r40"], other=ref), diff(_METRICS["3d05_r40"], other=ref)
+            o_delta += f" vs `{s.reference + suffix}`"
+            verdict = v05 = f"seed replicate (mean in `{base}`)"
         else:
             p_delta, o_delta, o05, verdict, v05 = "—", "—", "—", "reference", "reference"
         m = {k: format_value(_metric(rec, key)) for k, key in _METRICS.items()}
@@ -212,7 +278,8 @@ def render_markdown(result: dict) -> str:
     lines += ["", "## Row by row", ""]
     lines += [f"- {c['sentence']}" for c in comps] or ["- (no comparison yet)"]
     noise = result.get("noise") or {}
-    lines += ["", "Seed spread (|full_seed1 − full|, one pair): "
+    n_full = sum(split_seed(k)[0] == "full" for k in records)
+    lines += ["", f"Seed spread (range of `full` over {n_full} seed(s)): "
               + ", ".join(f"{k} {format_value(v)}" for k, v in noise.items()) + "."]
     other = [n for n, r in records.items()
              if any(k.startswith(("Pedestrian/", "Cyclist/")) for k in r.get("flat", {}))]

@@ -134,6 +134,71 @@ def test_comparisons_and_markdown_follow_the_measured_numbers():
     assert "Summary (generated): Car 3D AP moderate (IoU 0.7): 3 same direction, 1 opposite" in md
 
 
+def test_seed_replicates_are_paired_with_the_reference_at_the_same_seed():
+    records = {
+        "full": _rec("full", 50.0), "full_seed1": _rec("full_seed1", 51.0),  # spread 1.0
+        "fixed_pool": _rec("fixed_pool", 45.0),
+        "fixed_pool_seed1": _rec("fixed_pool_seed1", 48.0),  # -5, -3: mean -4, same direction
+        "fc": _rec("fc", 48.0), "fc_seed1": _rec("fc_seed1", 53.5),  # -2, +2.5: signs disagree
+        "cls_score_seed1": _rec("cls_score_seed1", 49.0),  # no seed-0 run: the seed-1 pair alone
+    }
+    comps, noise = compare(records)
+    by = {(c["setting"], c["quantity"]): c for c in comps}
+    fp = by["fixed_pool", "car_3d"]
+    assert fp["ours_deltas"] == pytest.approx([-5.0, -3.0])
+    assert fp["ours_delta"] == pytest.approx(-4.0) and fp["verdict"] == "same direction"
+    assert fp["ours_reference"] == pytest.approx(50.5) and fp["ours_setting"] == pytest.approx(46.5)
+    assert "mean of 2 seeds, per seed -5.00, -3.00" in fp["sentence"]
+    fc = by["fc", "car_3d"]
+    assert fc["ours_delta"] == pytest.approx(0.25) and fc["verdict"] == "within noise"
+    assert by["cls_score", "car_3d"]["ours_deltas"] == pytest.approx([-2.0])
+    assert noise["car_3d"] == pytest.approx(1.0)
+    # a third seed of the reference widens the spread to its range
+    _, noise3 = compare(dict(records, full_seed2=_rec("full_seed2", 47.5)))
+    assert noise3["car_3d"] == pytest.approx(3.5)
+
+    meta = {"data": "D", "train_frames": 4, "val_frames": 2, "budget": 2, "batch_size": 1,
+            "seed": 0, "seeds": [0, 1], "base_config": "B", "overrides": [], "machine": "M",
+            "date": "today", "finished": True}
+    md = render_markdown({"meta": meta, "settings": records, "comparisons": comps,
+                          "noise": noise})
+    rows = {}
+    for r in md.splitlines():  # the first table's row of each key (the cost table repeats them)
+        if r.startswith("| `"):
+            rows.setdefault(r.split("`")[1], r)
+    assert "-4.00 (-4.00), mean of 2 seeds" in rows["fixed_pool"]
+    assert "-3.00 vs `full_seed1`" in rows["fixed_pool_seed1"]
+    assert "seed replicate (mean in `fixed_pool`)" in rows["fixed_pool_seed1"]
+    assert "seed spread" in rows["full_seed1"] and "`--seeds 0,1`" in md
+
+
+def test_seed_jobs_and_finished_replicates_are_found(tmp_path):
+    from parta2.engine.ablate import _jobs, _parse_seeds, _plain, _with_others
+    from parta2.engine.config import config_to_dict
+
+    chosen = select_settings("full,full_seed1,fc")
+    jobs = _jobs(chosen, [0, 1], 0)
+    assert [(key, s.name, k) for key, s, k in jobs] == [
+        ("full", "full", None), ("full_seed1", "full", 1), ("fc", "fc", None),
+        ("fc_seed1", "fc", 1)]
+    assert [key for key, _, _ in _jobs(chosen, None, 0)] == ["full", "full_seed1", "fc"]
+    assert _parse_seeds("0, 1") == [0, 1] and _parse_seeds(None) is None
+    with pytest.raises(ConfigError, match="--seeds"):
+        _parse_seeds("0,x")
+
+    # a replicate run left in OUT/runs by another call is gathered only with the same config
+    fc = select_settings("fc")[0]
+    good = _plain(config_to_dict(setting_config(fc, overrides=["train.seed=1"], budget=2,
+                                                train_frames=4)))
+    for key, cfg in (("fc_seed1", good), ("fc_seed2", good), ("bogus_seed1", good)):
+        (tmp_path / "runs" / key).mkdir(parents=True)
+        (tmp_path / "runs" / key / "ablation_record.json").write_text(json.dumps(
+            dict(_rec(key, 40.0), budget=2, config=cfg)))
+    merged = _with_others({"fc": _rec("fc", 45.0), "full": _rec("full", 50.0)}, tmp_path,
+                          2, None, [], 4)
+    assert list(merged) == ["full", "fc", "fc_seed1"]  # fc_seed2's config has seed 1
+
+
 @pytest.mark.slow
 def test_tiny_real_ablation_writes_table_and_reuses_runs(synth_root, tmp_path):
     from parta2.data.database import build_database
