@@ -190,6 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", default=None, help="comma-separated frame ids (default: first 4)")
     s.add_argument("--out", required=True)
     s.add_argument("--html", action="store_true", help="also write interactive HTML pages")
+    s.add_argument("--score-threshold", type=float, default=0.0,
+                   help="draw only the detections scoring at least this (default 0: all)")
     s.set_defaults(func=cmd_viz)
 
     s = sub.add_parser("ablate", help="train the paper's ablation settings with equal budgets")

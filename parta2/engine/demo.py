@@ -79,6 +79,12 @@ def _prepare_out(out: Path) -> None:
     (out / _MARKER).write_text("parta2 demo output; `parta2 demo` may replace this folder\n")
 
 
+#: the pictures leave out detections below this score (the evaluation keeps them all):
+#: a short run scores RoIs over empty ground ~0.1-0.2, which rank below every true car
+#: and cost no AP but would clutter the picture
+PICTURE_SCORE_THRESHOLD = 0.3
+
+
 def _pictures(out: Path, checkpoint: Path, data: Path, plan: DemoPlan) -> list[Path]:
     """BEV pictures (``parta2 viz``) of the first val frames with the checkpoint's detections."""
     from argparse import Namespace
@@ -88,7 +94,8 @@ def _pictures(out: Path, checkpoint: Path, data: Path, plan: DemoPlan) -> list[P
 
     ids = read_split(data / "ImageSets" / "val.txt")[: plan.pictures]
     viz_from_args(Namespace(checkpoint=str(checkpoint), det=None, data=str(data), split="val",
-                            frames=",".join(ids), out=str(out), html=True))
+                            frames=",".join(ids), out=str(out), html=True,
+                            score_threshold=PICTURE_SCORE_THRESHOLD))
     return [out / f"{i}_bev.png" for i in ids]
 
 

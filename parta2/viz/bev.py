@@ -259,6 +259,7 @@ def viz_from_args(args) -> int:
     boxes coloured by their ground-truth part locations); with neither, the
     ground truth alone is drawn. The checkpoint's stage-I proposals go into
     the HTML page only (a toggle, off at first), not into the PNG.
+    ``--score-threshold`` leaves out the detections scoring below it.
     """
     from parta2.viz.sources import frame_ids, viz_frames
 
@@ -267,7 +268,7 @@ def viz_from_args(args) -> int:
     ids = frame_ids(Path(args.data), args.split, args.frames)
     count = 0
     for vf in viz_frames(Path(args.data), args.split, ids, checkpoint=args.checkpoint,
-                         det_dir=args.det):
+                         det_dir=args.det, min_score=float(getattr(args, "score_threshold", 0.0))):
         png = draw_bev(vf.points, gt_boxes=vf.gt_boxes, pred_boxes=vf.pred_boxes,
                        scores=vf.pred_scores, labels=vf.pred_names, part_locs=vf.part_locs,
                        fg_scores=vf.fg_scores, point_cloud_range=vf.point_cloud_range,

@@ -18,6 +18,7 @@ Shape shorthand: N points, M GT boxes, K detections, R proposals.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -151,12 +152,15 @@ def _cropped(points: np.ndarray, calib, size, point_cloud_range: Sequence[float]
 
 
 def viz_frames(root: Path, split: str, ids: Sequence[str], checkpoint: str | None = None,
-               det_dir: str | None = None) -> Iterator[VizFrame]:
+               det_dir: str | None = None, min_score: float = 0.0) -> Iterator[VizFrame]:
     """The frames ``ids`` of ``root``/``split`` with detections from ``checkpoint`` or ``det_dir``.
 
+    ``min_score`` drops the detections scoring below it from the picture (the title says
+    so); 0 draws every detection the model or the result file gives.
+
     Raises:
-        ConfigError: both ``checkpoint`` and ``det_dir`` given, or ``det_dir``
-            is not a folder.
+        ConfigError: both ``checkpoint`` and ``det_dir`` given, ``det_dir`` is not a
+            folder, or ``min_score`` is not a finite number >= 0.
         DataFormatError: a frame's files are missing or malformed.
     """
     from parta2.data.config import DataConfig
@@ -164,6 +168,9 @@ def viz_frames(root: Path, split: str, ids: Sequence[str], checkpoint: str | Non
 
     if checkpoint and det_dir:
         raise ConfigError("parta2 viz: give either --checkpoint or --det, not both")
+    if not (math.isfinite(min_score) and min_score >= 0):
+        raise ConfigError(f"parta2 viz: --score-threshold must be a finite number >= 0, "
+                          f"got {min_score}")
     if det_dir and not Path(det_dir).is_dir():
         raise ConfigError(f"parta2 viz: --det {det_dir}: not a folder")
     try:
@@ -195,17 +202,35 @@ def viz_frames(root: Path, split: str, ids: Sequence[str], checkpoint: str | Non
                 vf.fg_scores = _opt(det.point_seg_scores)
             else:
                 vf.points = _cropped(points, calib, size, pcr)
+            _drop_low_scores(vf, min_score)
             colour = "predicted part locations" if vf.part_locs is not None else "height"
-            vf.title = f"{fid}: {len(gt)} GT (green), {len(det)} detections; colour = {colour}"
+            vf.title = (f"{fid}: {len(gt)} GT (green), {len(vf.pred_boxes)} detections"
+                        f"{_above(min_score)}; colour = {colour}")
         else:
             vf.points = _cropped(points, calib, size, pcr)
             vf.part_locs, vf.fg_scores = gt_part_locations(vf.points, gt)
             if det_dir:
                 vf.pred_boxes, vf.pred_scores, vf.pred_names = _read_results(Path(det_dir), fid,
                                                                              calib)
-            n_det = "" if vf.pred_boxes is None else f", {len(vf.pred_boxes)} detections"
+                _drop_low_scores(vf, min_score)
+            n_det = ("" if vf.pred_boxes is None
+                     else f", {len(vf.pred_boxes)} detections{_above(min_score)}")
             vf.title = f"{fid}: {len(gt)} GT (green){n_det}; colour = GT part locations"
         yield vf
+
+
+def _drop_low_scores(vf: VizFrame, min_score: float) -> None:
+    """Keep the detections of ``vf`` scoring at least ``min_score`` (in place)."""
+    if min_score <= 0 or vf.pred_boxes is None or vf.pred_scores is None:
+        return
+    keep = vf.pred_scores >= min_score
+    vf.pred_boxes, vf.pred_scores = vf.pred_boxes[keep], vf.pred_scores[keep]
+    if vf.pred_names is not None:
+        vf.pred_names = [n for n, k in zip(vf.pred_names, keep, strict=True) if k]
+
+
+def _above(min_score: float) -> str:
+    return f" (score >= {min_score:g})" if min_score > 0 else ""
 
 
 def _opt(t) -> np.ndarray | None:

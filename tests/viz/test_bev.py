@@ -181,6 +181,24 @@ def test_viz_det_folder_writes_png_and_html(tiny_root, tmp_path, capsys):
     assert '"scores":[0.87]' in (out / "000000.html").read_text()
 
 
+def test_viz_score_threshold_leaves_out_lower_scores(tiny_root, tmp_path, capsys):
+    from parta2.viz.sources import viz_frames
+
+    det = str(tiny_root / "results")
+    kept, = viz_frames(tiny_root, "val", ["000000"], det_dir=det, min_score=0.87)
+    dropped, = viz_frames(tiny_root, "val", ["000000"], det_dir=det, min_score=0.9)
+    assert len(kept.pred_boxes) == 1 and kept.pred_names == ["Car"]
+    assert len(dropped.pred_boxes) == len(dropped.pred_scores) == len(dropped.pred_names) == 0
+    assert "0 detections (score >= 0.9)" in dropped.title
+    out = tmp_path / "thr"
+    assert cli_main(["viz", "--data", str(tiny_root), "--det", det, "--frames", "000000",
+                     "--out", str(out), "--html", "--score-threshold", "0.9"]) == 0
+    assert '"scores":[]' in (out / "000000.html").read_text()
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ConfigError, match="score-threshold"):
+            next(viz_frames(tiny_root, "val", ["000000"], det_dir=det, min_score=bad))
+
+
 def test_viz_cli_frames_and_errors(tiny_root, tmp_path):
     out = tmp_path / "cli"
     assert cli_main(["viz", "--data", str(tiny_root), "--frames", "000001", "--out", str(out)]) == 0
