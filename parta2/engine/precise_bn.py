@@ -2,7 +2,8 @@
 
 During training a BatchNorm layer keeps an exponential moving average of its batch
 statistics (``momentum`` 0.1: about the last ten batches). With small batches (one or two
-LiDAR frames, each a different scene) and weights that still move, that astale estimate, and evaluation runs the network with it. Measured on a 512-step run of the
+LiDAR frames, each a different scene) and weights that still move, that estimate is noisy
+and stale, and evaluation runs the network with it. Measured on a 512-step run of the
 small synthetic config (batch 1, cosine schedule), Car AP R40 moderate on val, moving
 averages -> re-estimated over 48 training frames with the final weights: 2D 24.7 -> 36.2,
 BEV 10.2 -> 12.4, 3D 2.1 -> 2.6; mid-run (step 384, lr still high) the moving averages made
