@@ -6,8 +6,9 @@
   last; an empty file for a frame without detections), the LiDAR boxes
   converted to the camera frame with the frame's calibration
   (``geometry.boxes_lidar_to_camera``), the 2D box the projected corners'
-  extent clipped to the image, ``alpha = rotation_y - atan2(y, x)`` wrapped to
-  [-pi, pi) (the observation angle; OpenPCDet's formula);
+  extent clipped to the image, ``alpha = rotation_y - atan2(x, z)`` of the camera-frame
+  location, wrapped to [-pi, pi) (KITTI's observation angle, as in its label files;
+  ``rotation_y + atan2(y, x)`` in LiDAR coordinates);
 * ``OUT/kitti_table.txt`` — the familiar AP table (R11 and R40, strict and
   relaxed overlaps; ``parta2.eval.kitti``);
 * ``OUT/metrics.json`` — ``{"split", "num_frames", "kitti": <parta2.eval.kitti
@@ -72,7 +73,7 @@ def detections_to_kitti(det: Detections, calib, image_size: tuple[int, int]) -> 
     cam = boxes_lidar_to_camera(boxes, calib)  # (K, 7) x, y, z, l, h, w, ry
     corners = calib.lidar_to_rect(boxes_to_corners(boxes).reshape(-1, 3)).reshape(k, 8, 3)
     bbox = torch.as_tensor(calib.boxes_to_image(corners, image_size))  # (K, 4)
-    alpha = limit_period(cam[:, 6] - torch.atan2(boxes[:, 1], boxes[:, 0]))
+    alpha = limit_period(cam[:, 6] - torch.atan2(cam[:, 0], cam[:, 2]))  # KITTI's definition
     scores = det.scores.detach().cpu().double().tolist()
     names = det.label_names
     cam, bbox, alpha = cam.numpy(), bbox.double().numpy(), alpha.tolist()

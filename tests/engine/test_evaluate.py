@@ -66,8 +66,11 @@ def test_detections_to_kitti_round_trip():
     cam = torch.tensor(np.array([[*o.location, o.dimensions[2], o.dimensions[0], o.dimensions[1],
                                   o.rotation_y] for o in objs]))
     torch.testing.assert_close(boxes_camera_to_lidar(cam, calib).float(), boxes, atol=1e-5, rtol=0)
-    for o, b in zip(objs, boxes):  # alpha = rotation_y - viewing angle of the centre
-        expect = o.rotation_y - math.atan2(float(b[1]), float(b[0]))
+    for o, b in zip(objs, boxes):  # alpha = rotation_y - viewing angle, KITTI's (camera) way
+        expect = o.rotation_y - math.atan2(o.location[0], o.location[2])
+        # the same angle from the LiDAR frame: the camera's x is the LiDAR's -y (to within
+        # the calibration's small rotation), so the ray term changes sign
+        assert math.cos(o.alpha - (o.rotation_y + math.atan2(float(b[1]), float(b[0])))) > 0.999
         assert math.isclose(math.cos(o.alpha - expect), 1.0, abs_tol=1e-9)
         assert -math.pi <= o.alpha < math.pi
         x1, y1, x2, y2 = o.bbox
@@ -104,13 +107,14 @@ def test_oracle_scores_perfectly(synth_root, tmp_path):
             np.testing.assert_allclose(d.location, g.location, atol=1e-5)
             np.testing.assert_allclose(d.dimensions, g.dimensions, atol=1e-6)
             assert math.cos(d.rotation_y - g.rotation_y) == pytest.approx(1.0)
+            assert math.cos(d.alpha - g.alpha) == pytest.approx(1.0, abs=1e-6)  # KITTI's alpha
             matched.append(dataclasses.replace(g, score=d.score))
         gt_annos.append(gt)
         as_dets.append(matched)
     ideal = evaluate(gt_annos, as_dets, cfg.class_names)
     for cls in cfg.class_names:
         for ap in ("AP_R11", "AP_R40"):
-            for m in ("bev", "3d"):
+            for m in ("bev", "3d", "aos"):
                 assert res["kitti"][cls][ap][m] == pytest.approx(ideal[cls][ap][m]), (cls, ap, m)
     assert res["flat"]["Car/AP_R40/3d/moderate"] > 0
     # the files say the same through the folder evaluator (parta2 eval)
