@@ -20,7 +20,7 @@ Figures (medians of ``--runs`` runs after one warm-up):
   forward, fp32 vs ``channels_last`` vs bf16 autocast vs both; bf16 pays off only on
   CPUs with AMX / AVX512-BF16 (reported from /proc/cpuinfo).
 * ``params``: parameter counts of the proposal heads, to compare with the paper's
-  Table 10 (anchor head 4 648 588 for 1 class / 4 662 952 for 3; free head
+  Table 9, tab:exp_params (anchor head 4 648 588 for 1 class / 4 662 952 for 3; free head
   1 775 269 / 1 775 527).
 
 The machine may be shared: the 1-minute load average before and after is
@@ -255,7 +255,7 @@ def _count(*modules) -> int:
 
 
 def param_counts() -> dict:
-    """Parameters of the proposal heads (paper Table 10) and of the whole stage I."""
+    """Parameters of the proposal heads (paper Table 9, tab:exp_params) and of the whole stage I."""
     out = {}
     for k, classes in ((1, ["Car"]), (3, CLASSES)):
         a = kitti_model("anchor", classes)

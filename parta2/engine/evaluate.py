@@ -18,8 +18,8 @@
   ``Car@relaxed/AP_R11/bev/easy``, ``recall/Car/0.7/100``,
   ``part_error/Car/mean`` — what training logs and ``train.best_metric`` picks from.
 
-Recall (paper Table 4) uses the class-agnostic stage-I proposals against the
-class's GT boxes of difficulty easy or moderate; the part error (Table 12)
+Recall (paper Table 5, tab:recall) uses the class-agnostic stage-I proposals against the
+class's GT boxes of difficulty easy or moderate; the part error (Table 14, tab:merror)
 the stage-I points inside the class's GT boxes (``parta2.eval.recall``).
 Frames the dataset skipped as bad are left out of every number.
 """

@@ -1,10 +1,11 @@
-"""Stage-I diagnostics: proposal recall (paper Table 4) and part-location error (Table 12).
+"""Stage-I diagnostics: proposal recall (paper Table 5, tab:recall) and part-location error
+(Table 14, tab:merror).
 
 Shape shorthand: R proposals of a frame (sorted by descending score), M GT
 boxes of a frame, P stage-I points of a frame. Boxes are LiDAR boxes
 (DESIGN.md §2).
 
-**Proposal recall** (Table 4): for each number of RoIs n in
+**Proposal recall** (Table 5, tab:recall): for each number of RoIs n in
 ``ROI_COUNTS`` and each 3D IoU threshold t in ``IOU_THRESHOLDS``, the
 fraction of GT boxes whose best 3D IoU with the frame's top-n proposals is
 >= t. The paper reports the car class at moderate difficulty (GT boxes of
@@ -13,7 +14,7 @@ with class-agnostic proposals; that is what the evaluation engine asks for.
 A frame with fewer than n proposals uses all it has (the test proposal
 layer keeps 100 by default: recall stops growing there).
 
-**Part-location error** (Table 12): ``AbsError_u = 1/|G| sum_{i in G}
+**Part-location error** (Table 14, tab:merror): ``AbsError_u = 1/|G| sum_{i in G}
 |pred_u(i) - target_u(i)|`` over the foreground points G of one GT object
 (stage-I points inside its box; targets from
 ``parta2.geometry.coders.part_location_targets``), u in {x, y, z}; the
@@ -44,8 +45,8 @@ __all__ = [
     "part_location_error",
 ]
 
-ROI_COUNTS = (10, 20, 30, 40, 50, 100, 200, 300)  # paper Table 4 rows
-IOU_THRESHOLDS = (0.5, 0.7)  # paper Table 4 columns
+ROI_COUNTS = (10, 20, 30, 40, 50, 100, 200, 300)  # paper Table 5 (tab:recall) rows
+IOU_THRESHOLDS = (0.5, 0.7)  # paper Table 5 (tab:recall) columns
 DIFFICULTY_NAMES = ("easy", "moderate", "hard")
 
 

@@ -23,16 +23,16 @@ not code forks:
 
 * ``stage_one_only``: no stage II; eval detections = stage-I proposals after
   the test NMS, filtered by ``roi_head.score_threshold`` and capped at
-  ``roi_head.max_detections`` (paper Table 5, rows 1-2).
+  ``roi_head.max_detections`` (paper Table 7, tab:exp_part, rows 1-2).
 * ``use_part_supervision``: False removes the part-location branch and loss
   from stage I; stage II then pools canonical coordinates instead of the
-  predicted part locations (paper Table 5).
+  predicted part locations (paper Table 7, tab:exp_part).
 * ``roi_head.fixed_size_pooling``: PointRCNN-like fixed-size RoI pooling
-  instead of RoI-aware pooling (paper Table 3; semantics owned by stage II).
-* ``roi_head.aggregation``: ``"sparse_conv"`` (paper) or ``"fc"`` (Table 4).
-* ``roi_head.pool_size``: RoI grid size (Table 3, 6 .. 14+).
+  instead of RoI-aware pooling (paper Table 2, tab:roiaware; semantics owned by stage II).
+* ``roi_head.aggregation``: ``"sparse_conv"`` (paper) or ``"fc"`` (Tables 2 and 4, tab:roiaware / tab:pa).
+* ``roi_head.pool_size``: RoI grid size (Table 3, tab:roisize: 6 .. 14+).
 * ``roi_head.score_type``: ``"iou"`` (IoU-guided, paper Eq. 5) or ``"cls"``
-  (Table 7).
+  (Table 8, tab:nms_score).
 """
 
 from __future__ import annotations
@@ -280,13 +280,13 @@ class RoIHeadConfig:
     Attributes:
         pool_size: RoI-aware pooling grid (Lx, Ly, Lz) (14^3).
         pool_max_points_per_voxel: cap of points per RoI voxel (OpenPCDet 128).
-        fixed_size_pooling: ablation (paper Table 3), see module docstring.
+        fixed_size_pooling: ablation (paper Table 2, tab:roiaware), see module docstring.
         pool_extra_width: metres added to the pooled box's (dx, dy, dz), centre and
             heading kept (``geometry.enlarge_boxes``); (0, 0, 0) pools in the RoI itself
             (paper, OpenPCDet). Enlarged, stage II also sees the points just outside the
             RoI: the ground below it and the rest of a car longer than its proposal.
             Targets and decoding stay relative to the RoI.
-        aggregation: ``"sparse_conv"`` (paper) or ``"fc"`` (Table 4 ablation).
+        aggregation: ``"sparse_conv"`` (paper) or ``"fc"`` (Tables 2 and 4 ablations).
         part_channels: SubM widths of the part branch (4 -> 64 -> 64).
         feature_channels: SubM widths of the feature branch (C -> 64 -> 64).
         merge_channels: SubM widths after concat, before the 2x2x2 max-pool.
@@ -311,7 +311,7 @@ class RoIHeadConfig:
         nms_threshold: final rotated NMS IoU (paper 0.01).
         max_detections: final detections per frame.
         downsample: the 2x2x2 sparse max-pool (stride 2) between the SubM convs
-            (paper: 14^3 -> 7^3; False = Table 4 row 2, no down-sampling). Needs
+            (paper: 14^3 -> 7^3; False = Table 4 (tab:pa) row 2, no down-sampling). Needs
             even pool sizes.
         sample_by_class: match a RoI only with the GT boxes of its own class
             (OpenPCDet ``SAMPLE_ROI_BY_EACH_CLASS``).

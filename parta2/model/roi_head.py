@@ -21,13 +21,13 @@ Data flow::
 
 Pooled channels. The 4 "part" channels are the predicted part locations (zeroed for
 points whose seg score is below ``part_score_threshold``, OpenPCDet's 0.3) and the
-seg score. Without part supervision (paper Table 5) they are the *canonical
+seg score. Without part supervision (paper Table 7, tab:exp_part) they are the *canonical
 coordinates* (metres, RoI frame) instead: the average of the points' LiDAR
 coordinates per voxel, moved to the canonical frame — the same as averaging the
 points' canonical coordinates, the transform being affine. Empty voxels are zero and
 not active.
 
-Fixed-size pooling (paper Table 3 (a), PointRCNN-like): every RoI is pooled with a
+Fixed-size pooling (paper Table 2, tab:roiaware; PointRCNN-like): every RoI is pooled with a
 box of its class's mean size (anchor sizes / ``free_head.mean_sizes``) at its own
 centre and heading; targets and decoding still use the RoI itself.
 

@@ -178,7 +178,7 @@ def iou_soft_labels(iou: Tensor, lo: float = 0.25, hi: float = 0.75) -> Tensor:
 
 def score_targets(iou: Tensor, cfg: RoIHeadConfig) -> Tensor:
     """Score-branch targets: Eq. 5 soft labels (``score_type: iou``) or, for the
-    classification ablation (``cls``, paper Table 7), 1 for foreground (IoU >= fg_iou)
+    classification ablation (``cls``, paper Table 8, tab:nms_score), 1 for foreground (IoU >= fg_iou)
     and 0 otherwise (the paper's single positive/negative definition)."""
     if cfg.score_type == "iou":
         return iou_soft_labels(iou, cfg.score_iou_lo, cfg.score_iou_hi)

@@ -1,4 +1,4 @@
-"""Proposal recall (paper Table 4) and part-location error (Table 12) on hand-built cases."""
+"""Proposal recall (paper Table 5, tab:recall) and part-location error (Table 14, tab:merror) on hand-built cases."""
 
 from __future__ import annotations
 
