@@ -2,7 +2,8 @@
 
 Every augmentation moves the points and the boxes by the same rigid (or
 similarity) transform about the sensor origin, so a point inside a box stays
-inside it with the same intra-object part location:
+inside it — with the same intra-object part location under rotation and scaling; the
+flip mirrors the box, so its part location (u, v, w) becomes (u, 1 - v, w):
 
 * flip about the x axis: ``y -> -y``, ``heading -> -heading``;
 * rotation by ``a`` about +z: xy rotated counter-clockwise, ``heading += a``;

@@ -11,9 +11,9 @@ of the points, and of the GT boxes in training) -> point shuffle ->
 Voxel grid: ``spatial_shape`` is the exact grid ``(D, H, W) = (nz, ny, nx)``
 of ``point_cloud_range / voxel_size`` — (40, 1600, 1408) for the defaults.
 OpenPCDet's data layer produces the same grid and its sparse backbone adds 1
-in z (41) so that the three stride-2 convolutions (padding (1,1,1), kernel 3)
-leave a z size of 2 at stride 8 (``41 -> 21 -> 11 -> 5`` then the
-``(3,1,1)``-kernel conv to 2); that padding is the backbone's business, so it
+in z (41) so that the three stride-2 convolutions (kernel 3, padding (1,1,1), the last
+(0,1,1)) and the ``(3,1,1)``-kernel BEV conv leave a z size of 2 at stride 8
+(``41 -> 21 -> 11 -> 5 -> 2``); that padding is the backbone's business, so it
 happens there (``spatial_shape[0] + 1``), not here.
 """
 

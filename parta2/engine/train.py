@@ -11,9 +11,9 @@ optimiser, scheduler, AMP scaler, ``(epoch, batch_in_epoch, step)`` and every
 process's RNG states. Nothing else carries state between steps: the data
 order is a function of ``(seed, epoch)`` (``engine.sampler.SeededSampler``),
 augmentation and the voxel subset functions of ``(data.seed, epoch, sample)``
-(``KittiDataset.set_epoch`` / ``FrameCollator``), the loaders draw their
-worker seeds from their own generators (never the global torch RNG, which is
-the dropout stream), a resumed epoch skips the consumed samples in the
+(``KittiDataset.set_epoch`` / ``FrameCollator``), the loader iterators are
+created inside a forked RNG (so the worker seeds they draw never move the global torch
+RNG, which is the dropout stream), a resumed epoch skips the consumed samples in the
 sampler, and evaluation runs inside a forked RNG. So on CPU a run stopped at
 any step and resumed ends bit-identical to an uninterrupted one (tested).
 

@@ -1,4 +1,7 @@
-"""Box coders: residual (anchors, paper Eq. 4), bin-based (anchor-free, Eq. 2/3), part targets.
+"""Box coders: residual (anchors), bin-based (anchor-free), part-location targets.
+
+Paper equations by LaTeX label: the residuals eqn:reg_targets, the bins eqn:bin-based and
+ort_loss.
 
 Boxes follow DESIGN.md §2: (..., 7) ``x, y, z, dx, dy, dz, heading``, centre
 in metres, heading CCW from +x in radians.
@@ -64,7 +67,7 @@ def _check_last7(t: Tensor, fn: str, name: str, finite: bool = True) -> None:
 
 
 class ResidualCoder:
-    """Anchor residual coder of the paper's Eq. 4 (SECOND / OpenPCDet ``ResidualCoder``).
+    """Anchor residual coder of the paper's eq. eqn:reg_targets (SECOND / OpenPCDet ``ResidualCoder``).
 
     Works on any leading shape ``(..., 7)``; ``boxes`` and ``anchors`` broadcast.
     """
@@ -187,7 +190,7 @@ def direction_targets(
 
 @dataclass
 class BinTargets:
-    """Bin-coder regression targets for N foreground points (paper Eq. 2/3).
+    """Bin-coder regression targets for N foreground points (paper eqs. eqn:bin-based, ort_loss).
 
     Attributes:
         bin_x, bin_y: (N,) int64 centre bins in ``[0, Bx)``.
@@ -239,7 +242,7 @@ def take_bin(values: Tensor, bins: Tensor) -> Tensor:
 
 
 class BinCoder:
-    """Bin-based point -> box coder of Part-A2-free (paper Eq. 2/3; PointRCNN's scheme).
+    """Bin-based point -> box coder of Part-A2-free (paper eqs. eqn:bin-based, ort_loss; PointRCNN's scheme).
 
     Args:
         search_range: S, metres; centre offsets in ``[-S, S)`` per axis are binned.

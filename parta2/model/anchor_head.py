@@ -5,7 +5,7 @@ per BEV cell (classes x rotations), N = H8 * W8 * A anchors, K classes.
 
 Three 1x1 convs on the RPN map: class scores (A * K, one sigmoid per class
 per anchor), box residuals (A * 7, :class:`~parta2.geometry.coders.ResidualCoder`,
-paper Eq. 4) and direction bins (A * 2). Losses (paper ``L_aware``, all
+paper eq. eqn:reg_targets) and direction bins (A * 2). Losses (paper ``L_aware``, all
 divided by ``M_pos``, the positive anchors of the batch):
 
 * ``rpn_cls``: sigmoid focal loss over positives and negatives;

@@ -31,7 +31,7 @@ not code forks:
   instead of RoI-aware pooling (paper Table 2, tab:roiaware; semantics owned by stage II).
 * ``roi_head.aggregation``: ``"sparse_conv"`` (paper) or ``"fc"`` (Tables 2 and 4, tab:roiaware / tab:pa).
 * ``roi_head.pool_size``: RoI grid size (Table 3, tab:roisize: 6 .. 14+).
-* ``roi_head.score_type``: ``"iou"`` (IoU-guided, paper Eq. 5) or ``"cls"``
+* ``roi_head.score_type``: ``"iou"`` (IoU-guided, paper eq. iou_cls) or ``"cls"``
   (Table 8, tab:nms_score).
 """
 
@@ -181,7 +181,7 @@ class AnchorHeadConfig:
             threshold (OpenPCDet ``MATCHED`` of the highest IoU).
         use_direction_classifier: the 2-bin direction classifier.
         dir_offset / dir_limit_offset: OpenPCDet's direction bin offsets
-            (pi/4, 0): bin = floor(limit_period(heading - offset, limit, pi)).
+            (pi/4, 0): bin = floor(limit_period(heading - offset, limit, 2 pi) / pi).
         smooth_l1_beta: smooth-L1 transition (OpenPCDet 1/9).
         code_weights: per-residual weights of the box loss.
         focal_alpha / focal_gamma: anchor classification focal loss.
@@ -222,14 +222,14 @@ def _default_mean_sizes() -> list[ClassSizeConfig]:
 
 @dataclass
 class FreeHeadConfig:
-    """Anchor-free bin-based proposal head (Part-A²-free, paper Eq. 2-3).
+    """Anchor-free bin-based proposal head (Part-A²-free, paper eqs. eqn:bin-based, ort_loss).
 
     Attributes:
         fc_channels: hidden widths of the per-point box MLP.
         loc_scope: search range S (metres) of the x/y bins (PointRCNN 3 m).
         loc_bin_size: bin size delta (metres) (PointRCNN 0.5 m).
         num_heading_bins: heading bins over 2 pi (12).
-        mean_sizes: per-class mean (l, w, h), the size prior of Eq. 3.
+        mean_sizes: per-class mean (l, w, h), the size prior of the eq. reg_loss size residuals.
         smooth_l1_beta: smooth-L1 transition of the residual terms (PointRCNN 1.0).
     """
 
@@ -304,8 +304,8 @@ class RoIHeadConfig:
         fg_iou: 3D IoU at/above which a RoI is foreground (box-refined) (0.55).
         bg_iou_lo: OpenPCDet's hard/easy background split (0.1).
         hard_bg_ratio: fraction of backgrounds drawn from [bg_iou_lo, fg) (0.8).
-        score_type: ``"iou"`` soft label (paper Eq. 5) or ``"cls"``.
-        score_iou_lo / score_iou_hi: Eq. 5 soft label 0 below, 1 above (0.25, 0.75).
+        score_type: ``"iou"`` soft label (paper eq. iou_cls) or ``"cls"``.
+        score_iou_lo / score_iou_hi: eq. iou_cls soft label 0 below, 1 above (0.25, 0.75).
         smooth_l1_beta: of the refinement loss.
         score_threshold: final detections below it are dropped (post-processing).
         nms_threshold: final rotated NMS IoU (paper 0.01).

@@ -1,4 +1,4 @@
-"""Anchor-free bin-based proposal head of Part-A²-free (paper §3.1.3, Eq. 2-3).
+"""Anchor-free bin-based proposal head of Part-A²-free (paper §3.1.3, eqs. eqn:bin-based, ort_loss).
 
 Shape shorthand: P stage-I points, C decoder channels (128), K classes,
 Cb = ``BinCoder.num_channels`` = 4 Bx + 2 Bh + 4 (76 with S = 3 m, delta = 0.5 m,
@@ -11,7 +11,7 @@ plus a residual, z as an offset from the point and the sizes as log-ratios
 to the class mean size. The class of a point's box is the argmax of the
 multi-class segmentation head, its score that class's sigmoid probability.
 
-Loss (paper Eq. 3, ``L_box``), on foreground points only, divided by
+Loss (paper eq. reg_loss, ``L_box``), on foreground points only, divided by
 ``N_pos``::
 
     sum_{u in x, y, heading} CE(bin_u) + smoothL1(res_u of the GT bin)

@@ -22,7 +22,7 @@ __all__ = [
 
 
 def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
-    """Sigmoid focal loss (Lin et al.; paper Eq. 2), element-wise.
+    """Sigmoid focal loss (Lin et al.; paper eq. eq:fl), element-wise.
 
     ``FL = -alpha_t (1 - p_t)^gamma log(p_t)`` with ``p_t = p`` for a target 1
     and ``1 - p`` for a target 0, ``alpha_t = alpha`` resp. ``1 - alpha``.

@@ -16,7 +16,7 @@ subtracting the RoI heading from its own (``boxes_to_canonical``).
 ``RoIHeadTemplate``): the GT box in the RoI's canonical frame, its relative heading
 ``theta_gt - theta_roi`` folded into ``[-pi/2, pi/2)`` — a box and its 180°-turned
 copy are the same cuboid, so the GT heading is flipped by pi when the difference
-exceeds pi/2 — then the residual coder (paper Eq. 4,
+exceeds pi/2 — then the residual coder (paper eq. eqn:reg_targets,
 :class:`~parta2.geometry.coders.ResidualCoder`) against the *canonical anchor*: the
 RoI moved to the origin with heading 0 (its sizes kept). The angle residual is the raw
 difference (paper: "directly encoded as theta_gt - theta_r"), no sine.

@@ -3,7 +3,7 @@
 Shape shorthand: S sampled RoIs of the batch, T_pos of them foreground.
 
 * ``L_score``: binary cross-entropy of the score logit against the score label
-  (paper Eq. 5 soft IoU label, or 0/1 for the classification ablation), averaged
+  (paper eq. iou_cls soft IoU label, or 0/1 for the classification ablation), averaged
   over the S sampled RoIs (OpenPCDet ``BinaryCrossEntropy`` over the valid RoIs).
 * ``L_box``: smooth-L1 (beta ``roi_head.smooth_l1_beta``, OpenPCDet 1/9) of the
   seven residuals (:func:`parta2.model.roi_coder.encode_refinement`), times

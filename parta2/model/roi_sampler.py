@@ -169,7 +169,7 @@ def sample_rois(max_iou: Tensor, roi_per_image: int = 128, fg_fraction: float = 
 
 
 def iou_soft_labels(iou: Tensor, lo: float = 0.25, hi: float = 0.75) -> Tensor:
-    """Paper Eq. 5: 0 below ``lo``, 1 above ``hi``, linear between.
+    """Paper eq. iou_cls: 0 below ``lo``, 1 above ``hi``, linear between.
 
     ``(iou - lo) / (hi - lo)`` clamped to [0, 1]; with (0.25, 0.75) that is ``2 IoU - 0.5``.
     """
@@ -177,7 +177,7 @@ def iou_soft_labels(iou: Tensor, lo: float = 0.25, hi: float = 0.75) -> Tensor:
 
 
 def score_targets(iou: Tensor, cfg: RoIHeadConfig) -> Tensor:
-    """Score-branch targets: Eq. 5 soft labels (``score_type: iou``) or, for the
+    """Score-branch targets: eq. iou_cls soft labels (``score_type: iou``) or, for the
     classification ablation (``cls``, paper Table 8, tab:nms_score), 1 for foreground (IoU >= fg_iou)
     and 0 otherwise (the paper's single positive/negative definition)."""
     if cfg.score_type == "iou":

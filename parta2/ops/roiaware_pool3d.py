@@ -1,5 +1,5 @@
 """RoI-aware point cloud feature pooling (Part-A² paper, Sec. "RoI-aware point cloud
-feature pooling", Eq. 6/7), in plain PyTorch for CPU and CUDA, with autograd to the features.
+feature pooling", eqs. eq_roiaware_pool, eq_roiaware), in plain PyTorch for CPU and CUDA, with autograd to the features.
 
 Each RoI is divided into a fixed ``X x Y x Z`` grid in its canonical frame and the features of
 the points inside the RoI are max- or average-pooled per grid cell. Empty cells stay zero and

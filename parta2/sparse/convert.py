@@ -3,13 +3,13 @@
 parta2 stores a sparse convolution weight as ``(Cout, kz, ky, kx, Cin)`` (spconv 2.x
 implicit-GEMM layout). Checkpoints in the wild use one of:
 
-==================  ========================  =========================================
-``source_layout``   weight shape              written by
-==================  ========================  =========================================
-``"spconv2"``       (Cout, kz, ky, kx, Cin)   spconv 2.x (default algorithms); kept
-``"spconv1"``       (kz, ky, kx, Cin, Cout)   spconv 1.x -- OpenPCDet's released models
-``"spconv2_native"`` (kz, ky, kx, Cout, Cin)   spconv 2.x with ``algo=ConvAlgo.Native``
-==================  ========================  =========================================
+====================  ========================  =========================================
+``source_layout``     weight shape              written by
+====================  ========================  =========================================
+``"spconv2"``         (Cout, kz, ky, kx, Cin)   spconv 2.x (default algorithms); kept
+``"spconv1"``         (kz, ky, kx, Cin, Cout)   spconv 1.x -- OpenPCDet's released models
+``"spconv2_native"``  (kz, ky, kx, Cout, Cin)   spconv 2.x with ``algo=ConvAlgo.Native``
+====================  ========================  =========================================
 
 ``"auto"`` (needs ``model``) keeps a weight whose shape already matches the model's
 and otherwise tries ``spconv1`` then ``spconv2_native`` -- the order of OpenPCDet's

@@ -8,7 +8,7 @@ with x (forward) pointing up and y (left) pointing left; axes are in metres.
 - points: foreground points (``fg_scores >= 0.5``, or every point with part
   locations when no scores are given) coloured by their part location,
   RGB = (x, y, z) in [0, 1]^3 as in the paper's Fig. 1 / 4; the others grey,
-  lighter with height (``parta2.viz.colors``);
+  lighter with height (``parta2.viz.common``);
 - GT boxes green; predicted boxes in their class colour (red for Car) with
   ``name score`` beside them; proposals thin, dashed, blue; every box has a
   heading mark, a line from its centre to the middle of its front face.

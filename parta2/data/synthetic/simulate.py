@@ -37,7 +37,7 @@ class SimFrame:
             what the label file holds.
         calib: the frame's calibration (KITTI 2011_09_26).
         boxes: (M,7) float64 exact LiDAR label boxes of the first M ``objects``
-            (DESIGN §2 convention); the file's labels are these rounded to 1 cm.
+            (DESIGN §2 convention); the file's labels are these rounded to 4 decimals.
         num_points: (M,) returned points on each labelled object.
         occluded_fraction: (M,) share of its would-be rays blocked by other objects.
         point_owner: (N,) index into ``scene.objects`` of the object each point
