@@ -587,7 +587,7 @@ def train(
         data_root: KITTI-layout dataset root (splits ``train`` and ``cfg.train.eval_split``).
         run_dir: the run folder (created; must not hold a run unless ``resume``).
         device: ``cpu``/``cuda``/``cuda:1``; default cuda if available.
-        components: model/dataset/collate builders (default :func:`default_components`).
+        components: model/dataset/loader builders (default :func:`default_components`).
         max_steps: stop (with a checkpoint) once this many global steps are done.
         progress: show the tqdm bar and echo log lines.
     """

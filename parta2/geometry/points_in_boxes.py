@@ -55,7 +55,8 @@ def points_in_boxes_pairs(points: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor
         boxes: (M, 7) LiDAR boxes.
 
     Returns:
-        ``(point_idx, box_idx)``: (P,) int64 each, sorted by box then point.
+        ``(point_idx, box_idx)``: (P,) int64 each, grouped by box (ascending); the order of
+        the points within a box is unspecified.
     """
     points, boxes = _check(points, boxes, "points_in_boxes_pairs")
     return _pairs(points, boxes)
