@@ -108,9 +108,10 @@ class AnchorHead(nn.Module):
         return AnchorPreds(cls, box, dirs)
 
     def anchors(self, spatial: Tensor, point_cloud_range) -> AnchorSet:
-        """The anchors of a (B, C, H8, W8) map over ``point_cloud_range``."""
+        """The anchors of a (B, C, H8, W8) map over ``point_cloud_range``, at least float32
+        (a half-precision map under autocast must not round the anchor centres)."""
         return self.anchor_cache(tuple(spatial.shape[2:]), point_cloud_range, spatial.device,
-                                 spatial.dtype)
+                                 torch.promote_types(spatial.dtype, torch.float32))
 
     # ------------------------------------------------------------------ train
 
@@ -121,7 +122,10 @@ class AnchorHead(nn.Module):
 
     def loss(self, preds: AnchorPreds, targets: AnchorTargets, anchors: AnchorSet
              ) -> tuple[Tensor, Tensor, Tensor | None]:
-        """(cls, box, dir) losses, each summed and divided by M_pos (unweighted)."""
+        """(cls, box, dir) losses, each summed and divided by M_pos (unweighted); computed in
+        float32 or wider even when autocast gave half-precision outputs."""
+        preds = AnchorPreds(*(None if t is None else t.to(torch.promote_types(t.dtype, torch.float32))
+                              for t in (preds.cls_logits, preds.box_deltas, preds.dir_logits)))
         pos = targets.positive  # (B, N)
         num_pos = pos.sum()
         cls_t = F.one_hot(targets.labels.clamp(min=0), self.num_classes + 1)[..., 1:]

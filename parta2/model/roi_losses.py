@@ -69,12 +69,16 @@ def roi_losses(score_logits: Tensor, box_deltas: Tensor, targets: RoITargets,
     """
     fg = targets.fg
     num_fg = targets.num_fg
+    # targets from absolute LiDAR coordinates: never in half precision (at 70 m a float16
+    # centre is off by up to 3 cm), whatever dtype autocast gave the head's outputs
+    dtype = torch.promote_types(box_deltas.dtype, torch.float32)
+    box_deltas, score_logits = box_deltas.to(dtype), score_logits.to(dtype)
     l_score = F.binary_cross_entropy_with_logits(
         score_logits, targets.score_labels.to(score_logits.dtype), reduction="mean"
     ) if score_logits.numel() else score_logits.sum()
 
-    rois = targets.rois.to(box_deltas.dtype)
-    gt = targets.gt_boxes.to(box_deltas.dtype)
+    rois = targets.rois.to(dtype)
+    gt = targets.gt_boxes.to(dtype)
     with torch.no_grad():
         reg_t = torch.zeros_like(box_deltas)
         if bool(fg.any()):

@@ -108,6 +108,13 @@ def _group_rows(rb: Rulebook, channels: int) -> int:
 class _SparseConvFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, features, weight, bias, rulebook: Rulebook):
+        # The engine picks its own compute dtype (_compute_dtype: float32 for half inputs);
+        # under autocast its GEMMs would be lowered to half while the accumulators stay float32.
+        with torch.autocast(features.device.type, enabled=False):
+            return _SparseConvFunction._forward(ctx, features, weight, bias, rulebook)
+
+    @staticmethod
+    def _forward(ctx, features, weight, bias, rulebook: Rulebook):
         rb = rulebook
         dtype = _compute_dtype(features.dtype)
         x = features.to(dtype).contiguous()
@@ -139,6 +146,11 @@ class _SparseConvFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
+        with torch.autocast(grad_out.device.type, enabled=False):
+            return _SparseConvFunction._backward(ctx, grad_out)
+
+    @staticmethod
+    def _backward(ctx, grad_out):
         features, weight = ctx.saved_tensors
         rb: Rulebook = ctx.rulebook
         need_x, need_w, need_b = ctx.needs_input_grad[:3]

@@ -49,3 +49,20 @@ def test_real_model_resume_is_bit_exact(prepared, tmp_path):
     for i, state in a["optimizer"]["state"].items():
         for k, v in state.items():
             assert torch.equal(v, b["optimizer"]["state"][i][k]), (i, k)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["anchor", "free"])
+def test_real_model_trains_under_cpu_bf16_autocast(prepared, tmp_path, variant):
+    """``train.cpu_bf16`` (autocast, as ``train.amp`` on CUDA): every stage runs and the
+    losses are finite — the sparse engine keeps float32, the box targets are not rounded."""
+    import json
+
+    config = CONFIG if variant == "anchor" else CONFIG.with_name("parta2_free_synth_small.yaml")
+    cfg = load_config(config, SMALL + ["train.cpu_bf16=true"])
+    run = train(cfg, prepared, tmp_path / variant, progress=False)
+    assert run.finished and run.step == 2
+    rows = [json.loads(line) for line in (tmp_path / variant / "metrics.jsonl").read_text().splitlines()]
+    losses = [v for r in rows if r["kind"] == "train" for v in r["loss"].values()]
+    assert len(losses) >= 2 * 7 and all(torch.isfinite(torch.tensor(v)) for v in losses)
+    assert all(r["loss"]["total"] > 0 for r in rows if r["kind"] == "train")

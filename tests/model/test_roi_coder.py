@@ -150,3 +150,21 @@ def test_box_loss_normalised_by_foreground_count():
         t = _targets(rois, torch.where(fg.unsqueeze(1), gt, rois), fg, torch.full((4,), 0.6))
         _, l_box, _ = roi_losses(torch.zeros(4), deltas, t, cfg)
         assert abs(float(l_box) - 7 * (1 - cfg.smooth_l1_beta / 2)) < 1e-4
+
+
+def test_losses_of_half_precision_outputs_use_full_precision_targets():
+    """Under autocast the head's outputs are half precision; the targets (differences of
+    absolute coordinates, here 60-70 m out) must not be: the loss of bf16 residuals equals
+    the loss of the same values in float32, and the perfect residuals still give ~0."""
+    gt = _random_boxes(6, 5, torch.float64)
+    gt[:, 0] += 60.0
+    rois = _near(gt, 6)
+    fg = torch.ones(6, dtype=torch.bool)
+    t = _targets(rois.float(), gt.float(), fg, torch.full((6,), 0.8))
+    cfg = RoIHeadConfig()
+    deltas = (encode_refinement(gt, rois) + 0.01).to(torch.bfloat16)
+    half = roi_losses(torch.zeros(6, dtype=torch.bfloat16), deltas, t, cfg)
+    full = roi_losses(torch.zeros(6), deltas.float(), t, cfg)
+    for a, b in zip(half[::-1], full[::-1], strict=True):  # corner, box, score
+        torch.testing.assert_close(a.float(), b)
+        assert a.dtype == torch.float32

@@ -146,6 +146,20 @@ def test_anchor_head_one_gemm_equals_three_convs(channels_last):
     torch.testing.assert_close(got.dir_logits, ref(head.conv_dir, 2))
 
 
+def test_anchors_of_a_half_precision_map_stay_full_precision():
+    """Under autocast the RPN map is half precision; the anchors (centres up to 70 m, which
+    float16 rounds by centimetres) and so the training targets must not follow it."""
+    from parta2.model.anchor_head import AnchorHead
+
+    head = AnchorHead(32, CLASSES, model_config("anchor").anchor_head)
+    pcr = (0.0, -40.0, -3.0, 70.4, 40.0, 1.0)
+    got = {dt: head.anchors(torch.zeros(1, 32, 4, 6, dtype=dt), pcr).boxes
+           for dt in (torch.float16, torch.bfloat16, torch.float32, torch.float64)}
+    assert got[torch.float16].dtype == got[torch.bfloat16].dtype == torch.float32
+    assert got[torch.float64].dtype == torch.float64
+    torch.testing.assert_close(got[torch.float16], got[torch.float32], rtol=0, atol=0)
+
+
 def test_rpn_checkpointing_gives_the_same_outputs_and_gradients():
     from parta2.model.backbone import RPNBackbone2D
     from parta2.model.config import RPNConfig

@@ -201,3 +201,25 @@ def test_rulebook_padding_invariants(sp):
     k = pairs[:, 2]
     expect = torch.stack([torch.zeros_like(k), k // 9 - 1, (k // 3) % 3 - 1, k % 3 - 1], 1)
     assert torch.equal(d, expect)
+
+
+def test_convolutions_under_autocast_compute_as_without(sp):
+    """Autocast (CPU bf16, as ``train.cpu_bf16``; CUDA fp16 under ``train.amp`` alike) must
+    not reach the engine's GEMMs: float32 features give the float32 result, with gradients."""
+    x = sp.random_sparse((6, 6, 6), 1, 0.3, 8, torch.float32, seed=7)
+    torch.manual_seed(2)
+    net = SparseSequential(SubMConv3d(8, 8, 3, bias=True, indice_key="s"),
+                           SparseConv3d(8, 8, 3, 2, 1, indice_key="d"),
+                           SparseMaxPool3d(1),
+                           SparseInverseConv3d(8, 4, 3, indice_key="d"))
+    results = []
+    for autocast in (False, True):
+        xf = x.replace_feature(x.features.clone().requires_grad_(True))
+        net.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            out = net(xf)
+        assert out.features.dtype == torch.float32
+        out.features.sum().backward()
+        results.append((out.features.detach(), xf.features.grad, net[0].weight.grad.clone()))
+    for a, b in zip(*results, strict=True):
+        torch.testing.assert_close(a, b)
