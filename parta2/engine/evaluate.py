@@ -5,8 +5,9 @@
 * ``OUT/data/NNNNNN.txt`` — one KITTI result file per frame (16 fields, score
   last; an empty file for a frame without detections), the LiDAR boxes
   converted to the camera frame with the frame's calibration
-  (``geometry.boxes_lidar_to_camera``), the 2D box the projected corners'
-  extent clipped to the image, ``alpha = rotation_y - atan2(x, z)`` of the camera-frame
+  (``geometry.boxes_lidar_to_camera``), the 2D box the projected box clipped to the
+  camera's near plane and to the image (``data.kitti.projection``, as the synthetic
+  labels; 0 0 0 0 for a box wholly behind the camera), ``alpha = rotation_y - atan2(x, z)`` of the camera-frame
   location, wrapped to [-pi, pi) (KITTI's observation angle, as in its label files;
   ``rotation_y + atan2(y, x)`` in LiDAR coordinates);
 * ``OUT/kitti_table.txt`` — the familiar AP table (R11 and R40, strict and
@@ -64,15 +65,17 @@ def detections_to_kitti(det: Detections, calib, image_size: tuple[int, int]) -> 
         K objects (truncated/occluded -1, as detections have none).
     """
     from parta2.data.kitti import KittiObject
-    from parta2.geometry import boxes_lidar_to_camera, boxes_to_corners, limit_period
+    from parta2.data.kitti.projection import project_lidar_boxes
+    from parta2.geometry import boxes_lidar_to_camera, limit_period
 
     k = len(det)
     if k == 0:
         return []
     boxes = det.boxes.detach().cpu().double()  # (K, 7) LiDAR
     cam = boxes_lidar_to_camera(boxes, calib)  # (K, 7) x, y, z, l, h, w, ry
-    corners = calib.lidar_to_rect(boxes_to_corners(boxes).reshape(-1, 3)).reshape(k, 8, 3)
-    bbox = torch.as_tensor(calib.boxes_to_image(corners, image_size))  # (K, 4)
+    proj = project_lidar_boxes(boxes, calib, image_size)
+    # a box with nothing in front of the camera gets an empty 2D box (it matches nothing)
+    bbox = torch.as_tensor(np.where(proj.in_view[:, None], proj.clipped, 0.0))  # (K, 4)
     alpha = limit_period(cam[:, 6] - torch.atan2(cam[:, 0], cam[:, 2]))  # KITTI's definition
     scores = det.scores.detach().cpu().double().tolist()
     names = det.label_names

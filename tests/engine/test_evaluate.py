@@ -21,7 +21,7 @@ import pytest
 import torch
 from torch import nn
 
-from parta2.data.kitti import KittiDataset, read_label
+from parta2.data.kitti import Calibration, KittiDataset, read_label
 from parta2.engine.config import load_config
 from parta2.engine.evaluate import detections_to_kitti, evaluate_model
 from parta2.eval.kitti import evaluate, evaluate_folders
@@ -55,7 +55,6 @@ class Oracle(nn.Module):
 
 
 def test_detections_to_kitti_round_trip():
-    from parta2.data.kitti import Calibration
 
     calib = Calibration.typical()
     boxes = torch.tensor([[12.0, 3.0, -0.8, 4.0, 1.7, 1.5, 0.4], [30.0, -6.0, -1.0, 0.8, 0.6, 1.8, -2.9]])
@@ -122,3 +121,28 @@ def test_oracle_scores_perfectly(synth_root, tmp_path):
                               split_file=synth_root / "ImageSets" / "val.txt",
                               classes=cfg.class_names)
     assert folder == res["kitti"]
+
+
+def test_result_2d_box_of_a_box_crossing_the_camera_plane():
+    """A car beside the sensor, half behind the camera plane: its 2D box is the near-plane
+    clipped projection (the synthetic labels' rule), not the whole image that projecting
+    the corners behind the camera gives; a box wholly behind the camera gets 0 0 0 0."""
+    from parta2.data.kitti.projection import project_lidar_boxes
+    from parta2.data.synthetic import project_boxes
+    from parta2.geometry import boxes_to_corners
+
+    calib = Calibration.typical()
+    size = (375, 1242)
+    boxes = torch.tensor([[1.5, -2.0, -0.8, 4.0, 1.7, 1.5, 0.0],  # beside, to the right
+                          [-10.0, 0.0, -0.8, 4.0, 1.7, 1.5, 0.0]])  # behind
+    det = Detections(boxes=boxes, scores=torch.tensor([0.9, 0.8]), labels=torch.tensor([1, 1]),
+                     names=["Car"])
+    beside, behind = detections_to_kitti(det, calib, size)
+    corners = calib.lidar_to_rect(boxes_to_corners(boxes[:1].double()).reshape(-1, 3)).reshape(1, 8, 3)
+    naive = calib.boxes_to_image(corners, size)[0]
+    assert float(naive[0]) == 0.0 and float(naive[2]) == 1241.0  # the whole width
+    x1, y1, x2, y2 = beside.bbox
+    assert x1 > size[1] / 2 and x2 == 1241.0 and y2 > y1  # the right edge of the image
+    np.testing.assert_allclose(beside.bbox, project_lidar_boxes(boxes[:1], calib, size).clipped[0])
+    np.testing.assert_allclose(beside.bbox, project_boxes(boxes[:1].numpy(), calib, size)[1][0])
+    assert list(behind.bbox) == [0.0, 0.0, 0.0, 0.0]

@@ -3,7 +3,7 @@
 Definitions (documented here once; the tests check them):
 
 - **Field of view.** An object is in view when its 3D box, clipped to the
-  camera's near plane (rect z >= ``NEAR_PLANE``), projects onto image_2
+  camera's near plane (rect z >= ``parta2.data.kitti.projection.NEAR_PLANE``), projects onto image_2
   (1242 x 375) with a non-empty overlap.
 - **2D box** (``bbox``): the projection through P2 of the 3D box's 8 corners
   (plus, for a box crossing the near plane, the points where its 12 edges cross
@@ -45,21 +45,19 @@ import numpy as np
 import torch
 
 from parta2.data.kitti import Calibration, KittiObject
-from parta2.geometry import boxes_lidar_to_camera, boxes_to_corners
+from parta2.data.kitti.projection import project_lidar_boxes
+from parta2.geometry import boxes_lidar_to_camera
 
 from .calib import IMAGE_SIZE
 from .lidar import Scan
 from .primitives import PrimitiveSet
 from .scene import Scene
 
-NEAR_PLANE = 0.1  # m, rect z of the camera's near clipping plane
 OCC_PARTLY, OCC_LARGELY = 0.10, 0.50  # occluded-fraction bounds of levels 0 / 1
 LABEL_MAX_DEPTH = 70.0  # m; farther targets in view become DontCare
 DECIMALS_2D, DECIMALS_3D = 2, 4
 # KITTI difficulty (spec §2): min 2D height (px, strictly greater), max occlusion, max truncation.
 DIFFICULTY = ((40.0, 0, 0.15), (25.0, 1, 0.30), (25.0, 2, 0.50))
-_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
-                   [0, 4], [1, 5], [2, 6], [3, 7]])
 
 
 @dataclass
@@ -97,39 +95,8 @@ def visibility(scan: Scan, prims: PrimitiveSet, owners: np.ndarray, num_rays: in
 
 def project_boxes(boxes: np.ndarray, calib: Calibration, image_size=IMAGE_SIZE):
     """2D boxes of LiDAR boxes (M,7): ``(unclipped (M,4), clipped (M,4), truncation (M,),
-    in_view (M,) bool)`` (see the module docstring for the near-plane handling)."""
-    M = boxes.shape[0]
-    if M == 0:
-        z4 = np.zeros((0, 4))
-        return z4, z4, np.zeros(0), np.zeros(0, bool)
-    corners = boxes_to_corners(torch.as_tensor(boxes, dtype=torch.float64)).numpy()  # (M,8,3)
-    rect = calib.lidar_to_rect(corners.reshape(-1, 3)).reshape(M, 8, 3)
-    a, b = rect[:, _EDGES[:, 0]], rect[:, _EDGES[:, 1]]  # (M,12,3)
-    za, zb = a[..., 2] - NEAR_PLANE, b[..., 2] - NEAR_PLANE
-    crossing = (za * zb) < 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(crossing, za / (za - zb), 0.0)
-    cut = a + s[..., None] * (b - a)  # (M,12,3) points on the near plane
-    cand = np.concatenate([rect, cut], axis=1)  # (M,20,3)
-    valid = np.concatenate([rect[..., 2] >= NEAR_PLANE, crossing], axis=1)
-    cand = np.where(valid[..., None], cand, np.array([0.0, 0.0, 1.0]))
-    uv, _ = calib.rect_to_image(cand.reshape(-1, 3))
-    uv = uv.reshape(M, 20, 2)
-    big = np.inf
-    lo = np.where(valid[..., None], uv, big).min(axis=1)
-    hi = np.where(valid[..., None], uv, -big).max(axis=1)
-    unclipped = np.concatenate([lo, hi], axis=1)
-    h, w = image_size
-    clipped = unclipped.copy()
-    clipped[:, 0::2] = np.clip(clipped[:, 0::2], 0, w - 1)
-    clipped[:, 1::2] = np.clip(clipped[:, 1::2], 0, h - 1)
-    any_valid = valid.any(axis=1)
-    cw, ch = clipped[:, 2] - clipped[:, 0], clipped[:, 3] - clipped[:, 1]
-    in_view = any_valid & (cw > 0) & (ch > 0)
-    full = (unclipped[:, 2] - unclipped[:, 0]) * (unclipped[:, 3] - unclipped[:, 1])
-    area_u = np.where(in_view, full, 1.0)
-    trunc = np.where(in_view, 1.0 - (cw * ch) / np.maximum(area_u, 1e-12), 1.0)
-    return unclipped, clipped, np.clip(trunc, 0.0, 1.0), in_view
+    in_view (M,) bool)`` (``parta2.data.kitti.projection``: clipped to the near plane)."""
+    return tuple(project_lidar_boxes(boxes, calib, image_size))
 
 
 def difficulty(obj: KittiObject) -> int:
