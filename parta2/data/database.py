@@ -89,6 +89,18 @@ def box_frame_to_lidar(
 # --------------------------------------------------------------------------- build
 
 
+def _pairs(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(point index, box index) of every point inside every box, sorted by box then point."""
+    from parta2.geometry import points_in_boxes_pairs
+
+    pt_idx, box_idx = points_in_boxes_pairs(
+        torch.from_numpy(np.ascontiguousarray(points[:, :3], dtype=np.float64)),
+        torch.from_numpy(np.asarray(boxes, dtype=np.float64)))
+    pt_idx, box_idx = pt_idx.numpy(), box_idx.numpy()
+    order = np.lexsort((pt_idx, box_idx))
+    return pt_idx[order], box_idx[order]
+
+
 def build_database(
     root: Path,
     split: str = "train",
@@ -143,12 +155,12 @@ def build_database(
                 continue
             if len(frame.gt_boxes) == 0:
                 continue
-            owner = box_owner(frame.points, frame.gt_boxes)  # (N,) box index or -1
-            order = np.argsort(owner, kind="stable")
-            counts = np.bincount(owner[owner >= 0], minlength=len(frame.gt_boxes))
-            starts = np.searchsorted(owner[order], np.arange(len(frame.gt_boxes)))
+            # every (point, box) pair: a point inside two overlapping labels goes to both
+            pt_idx, box_idx = _pairs(frame.points, frame.gt_boxes)
+            counts = np.bincount(box_idx, minlength=len(frame.gt_boxes))
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
             for m in range(len(frame.gt_boxes)):
-                pts = frame.points[order[starts[m]: starts[m] + counts[m]]]
+                pts = frame.points[pt_idx[starts[m]: starts[m] + counts[m]]]
                 local = lidar_to_box_frame(pts, frame.gt_boxes[m])
                 out.write(np.ascontiguousarray(local, dtype="<f4").tobytes())
                 objects.append({

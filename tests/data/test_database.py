@@ -145,3 +145,20 @@ def test_missing_database_and_bad_frame(tiny_root):
     with pytest.warns(UserWarning, match="000001"):
         summary = build_database(tiny_root, progress=False, skip_bad_frames=True)
     assert "1 bad frames skipped" in summary and "Car 3" in summary
+
+
+def test_points_inside_two_overlapping_labels_go_to_both(tmp_path, dataset_writer):
+    """As OpenPCDet's database: each object keeps every point inside its box, also the
+    points it shares with an overlapping label (a pedestrian beside a cyclist)."""
+    from parta2.data.kitti import read_velodyne
+
+    boxes = [[10.0, 0.0, -0.83, 0.8, 0.6, 1.73, 0.3],  # pedestrian
+             [10.0, 0.3, -0.83, 1.76, 0.6, 1.73, -0.2]]  # cyclist 0.3 m beside: overlapping
+    root = dataset_writer(tmp_path / "overlap", {"000000": (boxes, ["Pedestrian", "Cyclist"])})
+    build_database(root, progress=False)
+    index = json.loads(database_paths(root / "gt_database")[1].read_text())["objects"]
+    pts = torch.from_numpy(read_velodyne(root / "training" / "velodyne" / "000000.bin")[:, :3])
+    each = [points_in_boxes(pts.double(), torch.tensor([b], dtype=torch.float64)) >= 0
+            for b in boxes]
+    assert int((each[0] & each[1]).sum()) > 0  # some points are in both
+    assert [o["num_points"] for o in index] == [int(m.sum()) for m in each]
