@@ -121,8 +121,12 @@ def _done_steps(run_dir: Path) -> int:
 
 
 def run_setting(setting: Setting, cfg, data_root: Path, run_dir: Path, budget: int, *,
-                device: str | None = None, components=None, progress: bool = True) -> dict:
-    """Train ``setting`` for ``budget`` steps (resuming a partial run) and evaluate it on val."""
+                device: str | None = None, components=None, progress: bool = True,
+                name: str | None = None) -> dict:
+    """Train ``setting`` for ``budget`` steps (resuming a partial run) and evaluate it on val.
+
+    ``name``: the record's key (default the setting's name; ``<name>_seed<k>`` for a replicate).
+    """
     from parta2.engine.config import config_to_dict
     from parta2.engine.evaluate import evaluate_model
     from parta2.engine.inference import model_from_checkpoint
@@ -163,7 +167,7 @@ def run_setting(setting: Setting, cfg, data_root: Path, run_dir: Path, budget: i
                             make_loader=comps.make_loader, batch_size=run_cfg.train.batch_size,
                             num_workers=run_cfg.train.num_workers, progress=progress)
     record = {
-        "name": setting.name, "description": setting.description,
+        "name": name or setting.name, "description": setting.description,
         "overrides": list(setting.overrides), "variant": setting.variant,
         "budget": budget, "steps": steps, "train_seconds": t_train,
         "seconds_per_step": t_train / steps if t_train is not None else None,
@@ -232,9 +236,9 @@ def run_ablation(data_root: str | Path, out_dir: str | Path, *, budget: int = 60
     for i, (key, s, _) in enumerate(jobs, 1):
         if progress:
             print(f"[{i}/{len(jobs)}] {key}: {s.description} ({budget} steps)", flush=True)
-        rec = run_setting(s, configs[key], data_root, out_dir / "runs" / key, budget,
-                          device=device, components=components, progress=progress)
-        rec["name"] = key
+        rec = dict(run_setting(s, configs[key], data_root, out_dir / "runs" / key, budget,
+                               device=device, components=components, progress=progress,
+                               name=key), name=key)
         records[key] = rec
         if progress:
             ap = rec["flat"].get(f"{CAR}/AP_R40/3d/moderate")

@@ -218,3 +218,11 @@ def test_tiny_real_ablation_writes_table_and_reuses_runs(synth_root, tmp_path):
     again = run_ablation(synth_root, out, budget=1, settings="full", overrides=TINY,
                          progress=False, device="cpu")
     assert again["settings"]["full"]["train_seconds"] == res["settings"]["full"]["train_seconds"]
+    # --seeds 0,1: the seed-0 run is reused, the replicate trained as runs/full_seed1
+    seeded = run_ablation(synth_root, out, budget=1, settings="full", overrides=TINY, seeds=[0, 1],
+                          progress=False, device="cpu")
+    assert list(seeded["settings"]) == ["full", "full_seed1"]
+    assert seeded["settings"]["full"]["train_seconds"] == res["settings"]["full"]["train_seconds"]
+    rec = json.loads((out / "runs" / "full_seed1" / "ablation_record.json").read_text())
+    assert rec["name"] == "full_seed1" and rec["config"]["train"]["seed"] == 1
+    assert seeded["meta"]["seeds"] == [0, 1] and "`--seeds 0,1`" in (out / "ablation.md").read_text()
