@@ -90,13 +90,18 @@ def box_frame_to_lidar(
 
 
 def _pairs(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(point index, box index) of every point inside every box, sorted by box then point."""
+    """(point index, box index) of every point inside every box, sorted by box then point.
+
+    Only the points inside some box (``box_owner``: a BEV-grid pre-filter, then the exact
+    test) go to the all-pairs test, in the same float32 as ``box_owner``.
+    """
     from parta2.geometry import points_in_boxes_pairs
 
+    cand = np.flatnonzero(box_owner(points, boxes) >= 0)
     pt_idx, box_idx = points_in_boxes_pairs(
-        torch.from_numpy(np.ascontiguousarray(points[:, :3], dtype=np.float64)),
-        torch.from_numpy(np.asarray(boxes, dtype=np.float64)))
-    pt_idx, box_idx = pt_idx.numpy(), box_idx.numpy()
+        torch.from_numpy(np.ascontiguousarray(points[cand, :3], dtype=np.float32)),
+        torch.from_numpy(np.asarray(boxes, dtype=np.float32)))
+    pt_idx, box_idx = cand[pt_idx.numpy()], box_idx.numpy()
     order = np.lexsort((pt_idx, box_idx))
     return pt_idx[order], box_idx[order]
 
