@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from parta2.data.config import DEFAULT_CLASSES, SamplerConfig
-from parta2.data.pipeline import box_owner
+from parta2.data.pipeline import bev_candidates, box_owner
 from parta2.errors import DataFormatError
 from parta2.structures import Frame
 
@@ -92,12 +92,12 @@ def box_frame_to_lidar(
 def _pairs(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(point index, box index) of every point inside every box, sorted by box then point.
 
-    Only the points inside some box (``box_owner``: a BEV-grid pre-filter, then the exact
-    test) go to the all-pairs test, in the same float32 as ``box_owner``.
+    Only the BEV-grid candidates (``bev_candidates``) go to the exact test, in the same
+    float32 as ``box_owner``.
     """
     from parta2.geometry import points_in_boxes_pairs
 
-    cand = np.flatnonzero(box_owner(points, boxes) >= 0)
+    cand = bev_candidates(points, boxes)
     pt_idx, box_idx = points_in_boxes_pairs(
         torch.from_numpy(np.ascontiguousarray(points[cand, :3], dtype=np.float32)),
         torch.from_numpy(np.asarray(boxes, dtype=np.float32)))

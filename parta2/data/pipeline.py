@@ -31,6 +31,7 @@ from parta2.structures import Batch, Frame
 
 __all__ = [
     "box_owner",
+    "bev_candidates",
     "fov_mask",
     "range_mask",
     "boxes_in_range_mask",
@@ -41,18 +42,15 @@ __all__ = [
 
 
 BEV_CELL_M = 1.0
-"""Cell size (m) of the BEV occupancy grid that pre-filters :func:`box_owner`'s points."""
+"""Cell size (m) of the BEV occupancy grid of :func:`bev_candidates`."""
 _AABB_MARGIN_M = 0.01
 """Slack (m) on each box's BEV bounding box, far above geometry's 1e-5 m face tolerance."""
 
 
 def box_owner(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """``parta2.geometry.points_in_boxes`` for numpy frames, pre-filtered on a BEV grid.
-
-    The boxes' axis-aligned BEV bounds are rasterised into a coarse occupancy grid
-    (a 2D difference array, cumulative sums); only the points in an occupied cell
-    — a few percent of a LiDAR frame — go to the exact test. Same result as
-    ``points_in_boxes(points, boxes)``, an order of magnitude faster on full frames.
+    """``parta2.geometry.points_in_boxes`` for numpy frames, pre-filtered on a BEV grid
+    (:func:`bev_candidates`). Same result as ``points_in_boxes(points, boxes)``, an order
+    of magnitude faster on full frames.
 
     Args:
         points: (N, 3+C) LiDAR points; boxes: (M, 7) LiDAR boxes.
@@ -62,8 +60,27 @@ def box_owner(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     from parta2.geometry import points_in_boxes
 
     owner = np.full(len(points), -1, dtype=np.int64)
+    cand = bev_candidates(points, boxes)
+    if len(cand):
+        sub = torch.from_numpy(np.ascontiguousarray(points[cand, :3], dtype=np.float32))
+        owner[cand] = points_in_boxes(sub, torch.from_numpy(np.asarray(boxes, np.float32))).numpy()
+    return owner
+
+
+def bev_candidates(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Indices (ascending) of the points that may lie in one of ``boxes``: a superset.
+
+    The boxes' axis-aligned BEV bounds are rasterised into a coarse occupancy grid
+    (a 2D difference array, cumulative sums); the points in an occupied cell — a few
+    percent of a LiDAR frame — are the candidates for an exact points-in-boxes test.
+
+    Args:
+        points: (N, 3+C) LiDAR points; boxes: (M, 7) LiDAR boxes.
+    Returns:
+        (C,) int64 point indices.
+    """
     if len(points) == 0 or len(boxes) == 0:
-        return owner
+        return np.zeros(0, dtype=np.int64)
     b = np.asarray(boxes, dtype=np.float64)
     c, s = np.abs(np.cos(b[:, 6])), np.abs(np.sin(b[:, 6]))
     ex = 0.5 * (c * b[:, 3] + s * b[:, 4]) + _AABB_MARGIN_M  # (M,) AABB half extents
@@ -84,11 +101,7 @@ def box_owner(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     py = np.floor((np.asarray(points[:, 1], np.float64) - y0) / BEV_CELL_M)
     ok = (px >= 0) & (px < nx) & (py >= 0) & (py < ny)
     cand = np.flatnonzero(ok)
-    cand = cand[occupied[px[cand].astype(np.int64), py[cand].astype(np.int64)]]
-    if len(cand):
-        sub = torch.from_numpy(np.ascontiguousarray(points[cand, :3], dtype=np.float32))
-        owner[cand] = points_in_boxes(sub, torch.from_numpy(b.astype(np.float32))).numpy()
-    return owner
+    return cand[occupied[px[cand].astype(np.int64), py[cand].astype(np.int64)]]
 
 
 def fov_mask(points: np.ndarray, calib, image_size: tuple[int, int]) -> np.ndarray:

@@ -64,6 +64,8 @@ from parta2.engine.ablate_report import (  # noqa: F401
     compare,
     format_value,
     render_markdown,
+    seed_key,
+    seed_order,
     split_seed,
     summary,
 )
@@ -137,7 +139,7 @@ def run_setting(setting: Setting, cfg, data_root: Path, run_dir: Path, budget: i
     cfg_dict = _plain(config_to_dict(cfg))
     old = json.loads(record_path.read_text()) if record_path.is_file() else {}
     if old.get("config") == cfg_dict and old.get("budget") == budget:
-        return old
+        return dict(old, name=name or setting.name)
     saved = run_dir / "config.yaml"
     if saved.is_file() and _plain(load_yaml(saved)) != cfg_dict:
         raise Parta2Error(f"{run_dir} holds a run of another config; remove it or choose "
@@ -193,11 +195,9 @@ def _jobs(chosen: list[Setting], seeds: list[int] | None, base_seed: int) -> lis
     jobs: dict[str, tuple[str, Setting, int | None]] = {}
     for s in chosen:
         for k in (seeds or [base_seed]):
-            if k == base_seed or _pins_seed(s):
-                jobs.setdefault(s.name, (s.name, s, None))
-            else:
-                key = f"{s.name}_seed{k}"
-                jobs.setdefault(key, (key, s, k))
+            seed = None if k == base_seed or _pins_seed(s) else k
+            key = seed_key(s.name, seed)
+            jobs.setdefault(key, (key, s, seed))
     return list(jobs.values())
 
 
@@ -236,9 +236,8 @@ def run_ablation(data_root: str | Path, out_dir: str | Path, *, budget: int = 60
     for i, (key, s, _) in enumerate(jobs, 1):
         if progress:
             print(f"[{i}/{len(jobs)}] {key}: {s.description} ({budget} steps)", flush=True)
-        rec = dict(run_setting(s, configs[key], data_root, out_dir / "runs" / key, budget,
-                               device=device, components=components, progress=progress,
-                               name=key), name=key)
+        rec = run_setting(s, configs[key], data_root, out_dir / "runs" / key, budget,
+                          device=device, components=components, progress=progress, name=key)
         records[key] = rec
         if progress:
             ap = rec["flat"].get(f"{CAR}/AP_R40/3d/moderate")
@@ -250,11 +249,12 @@ def run_ablation(data_root: str | Path, out_dir: str | Path, *, budget: int = 60
     return result
 
 
+_TABLE_INDEX = {s.name: i for i, s in enumerate(SETTINGS)}
+
+
 def _table_order(key: str) -> tuple[int, int]:
-    base, suffix = split_seed(key)
-    names = [s.name for s in SETTINGS]
-    return names.index(base) if base in names else len(names), (
-        int(suffix[len("_seed"):]) if suffix else -1)
+    base, seed = split_seed(key)
+    return _TABLE_INDEX.get(base, len(_TABLE_INDEX)), seed_order(seed)
 
 
 def _with_others(records: dict[str, dict], out_dir: Path, budget: int, base_config,
@@ -270,11 +270,11 @@ def _with_others(records: dict[str, dict], out_dir: Path, budget: int, base_conf
         key = path.parent.name
         if key in merged:
             continue
-        base, suffix = split_seed(key)
+        base, seed = split_seed(key)
         if key in _BY_NAME:
             setting, extra = _BY_NAME[key], []
-        elif suffix and base in _BY_NAME:
-            setting, extra = _BY_NAME[base], [_seed_override(int(suffix[len("_seed"):]))]
+        elif seed is not None:  # split_seed only splits off a seed after a setting's name
+            setting, extra = _BY_NAME[base], [_seed_override(seed)]
         else:
             continue
         rec = json.loads(path.read_text())

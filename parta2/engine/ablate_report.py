@@ -44,20 +44,24 @@ _MEASURED = ("same direction", "opposite direction", "within noise")
 _SEED_SUFFIX = re.compile(r"^(?P<base>.+)_seed(?P<seed>\d+)$")
 
 
-def split_seed(key: str) -> tuple[str, str]:
-    """(setting name, seed suffix) of a record key.
-
-    ``"fc_seed1"`` -> ``("fc", "_seed1")``; ``"full_seed1"`` -> ``("full", "_seed1")`` (the
-    registered replicate is the reference at seed 1); ``"fc"`` -> ``("fc", "")``.
-    """
+def split_seed(key: str) -> tuple[str, int | None]:
+    """(setting name, seed or None) of a record key: ``"fc_seed1"`` -> ``("fc", 1)``;
+    ``"full_seed1"`` -> ``("full", 1)`` (the registered replicate is the reference at
+    seed 1); ``"fc"`` -> ``("fc", None)``. Inverse: :func:`seed_key`."""
     m = _SEED_SUFFIX.match(key)
     if m and m["base"] in _BY_NAME:
-        return m["base"], f"_seed{m['seed']}"
-    return key, ""
+        return m["base"], int(m["seed"])
+    return key, None
 
 
-def _suffix_order(suffix: str) -> int:
-    return -1 if not suffix else int(suffix[len("_seed"):])
+def seed_key(name: str, seed: int | None) -> str:
+    """The record key of setting ``name`` at ``seed`` (None: the config's own seed)."""
+    return name if seed is None else f"{name}_seed{seed}"
+
+
+def seed_order(seed: int | None) -> int:
+    """Sort key: the config's own seed first, then the replicates by seed."""
+    return -1 if seed is None else seed
 
 
 def _mean(values: list[float]) -> float:
@@ -135,10 +139,10 @@ def compare(records: dict[str, dict]) -> tuple[list[dict], dict]:
         sentence; ``noise`` the range of each quantity's R40 number over ``full``'s seeds
         (``|full_seed1 - full|`` for two; None with fewer than two or no number).
     """
-    by_setting: dict[str, dict[str, dict]] = {}
+    by_setting: dict[str, dict[int | None, dict]] = {}
     for key, rec in records.items():
-        base, suffix = split_seed(key)
-        by_setting.setdefault(base, {})[suffix] = rec
+        base, seed = split_seed(key)
+        by_setting.setdefault(base, {})[seed] = rec
     fulls = list(by_setting.get("full", {}).values())
     noise: dict[str, float | None] = {}
     out: list[dict] = []
@@ -146,8 +150,8 @@ def compare(records: dict[str, dict]) -> tuple[list[dict], dict]:
         if s.name not in by_setting or s.paper is None or s.reference is None:
             continue
         runs, refs = by_setting[s.name], by_setting.get(s.reference, {})
-        pairs = [(refs.get(x), runs[x]) for x in sorted(runs, key=_suffix_order)
-                 if x in refs or x == ""] or [(None, next(iter(runs.values())))]
+        pairs = [(refs.get(k), runs[k]) for k in sorted(runs, key=seed_order)
+                 if k in refs or k is None] or [(None, next(iter(runs.values())))]
         what = f"{s.name} vs {s.reference} ({s.paper.table})"
         for label, qty, p_ref, p_set, key, key11 in _quantities(s.paper, s.paper_reference):
             if qty not in noise:
@@ -238,7 +242,7 @@ def render_markdown(result: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, rec in records.items():
-        base, suffix = split_seed(name)
+        base, seed = split_seed(name)
         s = _BY_NAME.get(base)
         c, c05 = car.get(base), car05.get(base)
         paper = s.paper if s is not None else None
@@ -249,23 +253,24 @@ def render_markdown(result: dict) -> str:
             a, b = _metric(other, key), _metric(rec, key)
             return _d(b - a) if a is not None and b is not None else "n/a"
 
-        if c is not None and not suffix:
+        if c is not None and seed is None:
             n = len(c["ours_deltas"])
             p_delta = _d(c["paper_delta"])
             o_delta = (f"{_d(c['ours_delta'])} ({_d(c['ours_delta_r11'])})"
                        + (f", mean of {n} seeds" if n > 1 else ""))
             o05 = _d(c05["ours_delta"]) if c05 else "n/a"
             verdict, v05 = c["verdict"], c05["verdict"] if c05 else "n/a"
-        elif suffix and base == "full":
+        elif seed is not None and base == "full":
             full = records.get("full")
             p_delta = "—"
             o_delta, o05 = diff(_METRICS["3d_r40"], other=full), diff(_METRICS["3d05_r40"], other=full)
             verdict = v05 = "seed spread"
-        elif suffix and s is not None and s.reference is not None:
-            ref = records.get(s.reference + suffix)
+        elif seed is not None and s is not None and s.reference is not None:
+            ref_key = seed_key(s.reference, seed)
+            ref = records.get(ref_key)
             p_delta = _d(c["paper_delta"]) if c is not None else "—"
             o_delta, o05 = diff(_METRICS["3d_r40"], other=ref), diff(_METRICS["3d05_r40"], other=ref)
-            o_delta += f" vs `{s.reference + suffix}`"
+            o_delta += f" vs `{ref_key}`"
             verdict = v05 = f"seed replicate (mean in `{base}`)"
         else:
             p_delta, o_delta, o05, verdict, v05 = "—", "—", "—", "reference", "reference"
