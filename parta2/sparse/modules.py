@@ -34,15 +34,13 @@ from torch import nn
 from . import backend as _backend
 from .functional import sparse_conv, sparse_max_pool
 from .rulebook import Rulebook, conv_rulebook, subm_rulebook, triple
+from .spconv_bridge import spconv_forward
 from .tensor import SparseTensor
 
 __all__ = [
     "SparseModule", "SubMConv3d", "SparseConv3d", "SparseInverseConv3d", "SparseMaxPool3d",
     "SparseSequential",
 ]
-
-# Where spconv's own rulebooks live inside SparseTensor.indice_dict (spconv backend).
-SPCONV_DICT_KEY = "__spconv__"
 
 
 @dataclass
@@ -140,7 +138,6 @@ class _SparseConvBase(SparseModule):
     def forward(self, x: SparseTensor) -> SparseTensor:
         self._check_input(x)
         if _backend.resolve(self.backend, x.features) == "spconv":
-            from .spconv_bridge import spconv_forward
             return spconv_forward(self, x)
         return self._torch_forward(x)
 

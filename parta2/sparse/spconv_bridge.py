@@ -5,20 +5,19 @@ Each module gets a lazily built spconv twin (kept out of ``state_dict``) whose
 parta2 module. spconv's rulebooks are kept in ``indice_dict["__spconv__"]`` of the
 parta2 ``SparseTensor`` chain (the newest, since spconv copies the dict at every layer), so
 ``indice_key`` sharing works as in spconv.
-Used only for CUDA tensors (see :mod:`parta2.sparse.backend`).
+Used only for CUDA tensors (see :mod:`parta2.sparse.backend`). The bridge sits below
+:mod:`parta2.sparse.modules`: it knows a module by its ``_subm`` / ``_inverse`` flags and its
+spconv constructor attributes, never by its class, so the modules can import it.
 """
 
 from __future__ import annotations
 
-from .modules import (
-    SPCONV_DICT_KEY,
-    SparseConv3d,
-    SparseInverseConv3d,
-    SubMConv3d,
-)
 from .tensor import SparseTensor
 
-__all__ = ["to_spconv", "from_spconv", "spconv_forward"]
+__all__ = ["SPCONV_DICT_KEY", "to_spconv", "from_spconv", "spconv_forward"]
+
+# Where spconv's own rulebooks live inside SparseTensor.indice_dict (spconv backend).
+SPCONV_DICT_KEY = "__spconv__"
 
 
 def to_spconv(x: SparseTensor):
@@ -39,19 +38,17 @@ def _make_twin(module):
     import spconv.pytorch as spc
 
     bias = module.bias is not None
-    if isinstance(module, SubMConv3d):
+    if module._subm:
         twin = spc.SubMConv3d(module.in_channels, module.out_channels, module.kernel_size,
                               bias=bias, indice_key=module.indice_key)
-    elif isinstance(module, SparseInverseConv3d):
+    elif module._inverse:
         twin = spc.SparseInverseConv3d(module.in_channels, module.out_channels,
                                        module.kernel_size, indice_key=module.indice_key,
                                        bias=bias)
-    elif isinstance(module, SparseConv3d):
+    else:
         twin = spc.SparseConv3d(module.in_channels, module.out_channels, module.kernel_size,
                                 stride=module.stride, padding=module.padding, bias=bias,
                                 indice_key=module.indice_key)
-    else:  # pragma: no cover - only the classes above dispatch here
-        raise TypeError(type(module).__name__)
     if tuple(twin.weight.shape) != tuple(module.weight.shape):
         raise RuntimeError(f"spconv weight layout {tuple(twin.weight.shape)} differs from "
                            f"parta2's {tuple(module.weight.shape)}")
@@ -76,7 +73,7 @@ def spconv_forward(module, x: SparseTensor) -> SparseTensor:
     # spconv gives every output a *copy* of the input's indice_dict plus its own entry; keep the
     # newest (a superset) as the chain's spconv dict.
     x.indice_dict[SPCONV_DICT_KEY] = out.indice_dict
-    if isinstance(module, SubMConv3d):
+    if module._subm:
         return x.replace_feature(out.features)
     indices = out.indices.to(x.indices.dtype) if out.indices.dtype != x.indices.dtype \
         else out.indices

@@ -1,0 +1,182 @@
+"""The package's import graph: no cycle, no arrow that runs upward, no argparse below the CLI.
+
+Every ``import`` statement of ``parta2/`` counts, function-local ones included
+(they are how cycles hide). The layers, bottom to top (a module may import its
+own layer's package and the layers below; siblings of one rank do not import
+each other):
+
+    0  version, errors, machine        leaves: the version string, error types, the CPU's name
+    1  config, structures              config machinery; Frame/Batch/Detections dataclasses
+    2  geometry                        box maths
+    3  sparse, ops                     sparse conv engine; voxelize, RoI-aware pooling
+    4  data, model                     KITTI/synthetic data; the detector
+    5  eval                            KITTI metric, recall
+    6  viz                             pictures (draws what it is given)
+    7  engine                          build, train, evaluate, inference, demo, ablate
+    8  cli                             the ``parta2`` command and its subcommands
+    9  parta2 (the package root)       the public facade (``Detector``), ``__main__``
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1] / "parta2"
+
+RANKS = {
+    "version": 0, "errors": 0, "machine": 0,
+    "config": 1, "structures": 1,
+    "geometry": 2,
+    "sparse": 3, "ops": 3,
+    "data": 4, "model": 4,
+    "eval": 5,
+    "viz": 6,
+    "engine": 7,
+    "cli": 8,
+    "": 9, "__main__": 9,
+}
+
+
+def _modules() -> dict[str, Path]:
+    mods = {}
+    for path in ROOT.rglob("*.py"):
+        parts = ("parta2", *path.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        mods[".".join(parts)] = path
+    return mods
+
+
+def _imports(name: str, path: Path, mods: dict[str, Path]) -> set[str]:
+    """The parta2 modules that ``name``'s import statements load (besides ancestor packages)."""
+    is_pkg = path.name == "__init__.py"
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = name.split(".") if is_pkg else name.split(".")[:-1]
+                base = base[: len(base) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            else:
+                target = node.module or ""
+            for alias in node.names:
+                sub = f"{target}.{alias.name}"
+                out.add(sub if sub in mods else target)
+    return {m for m in out if m in mods and m != name}
+
+
+def _graph() -> dict[str, set[str]]:
+    mods = _modules()
+    return {name: _imports(name, path, mods) for name, path in mods.items()}
+
+
+def _group(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else ""
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found = []
+    for start in sorted(graph):
+        if start in index:
+            continue
+        work = [(start, iter(sorted(graph[start])))]
+        index[start] = low[start] = len(index)
+        stack.append(start)
+        on_stack.add(start)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = len(index)
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph[child]))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                comp = []
+                while True:
+                    top = stack.pop()
+                    on_stack.discard(top)
+                    comp.append(top)
+                    if top == node:
+                        break
+                if len(comp) > 1:
+                    found.append(sorted(comp))
+    return found
+
+
+def test_every_module_has_a_layer():
+    unknown = sorted({_group(m) for m in _modules()} - set(RANKS))
+    assert not unknown, f"give these packages a rank in RANKS: {unknown}"
+
+
+def test_no_import_cycle():
+    cycles = _cycles(_graph())
+    assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_no_upward_or_sideways_import():
+    bad = []
+    for module, targets in sorted(_graph().items()):
+        rank, group = RANKS[_group(module)], _group(module)
+        for target in sorted(targets):
+            t_group = _group(target)
+            if t_group == group:
+                continue
+            if RANKS[t_group] >= rank:
+                bad.append(f"{module} -> {target}")
+    assert not bad, "imports that run upward or sideways:\n" + "\n".join(bad)
+
+
+def test_no_argparse_below_the_cli():
+    bad = []
+    for module, path in sorted(_modules().items()):
+        if _group(module) in ("cli", "", "__main__"):
+            continue
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import) and any(a.name == "argparse" for a in node.names):
+                bad.append(module)
+            elif isinstance(node, ast.ImportFrom) and node.module == "argparse":
+                bad.append(module)
+            elif isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                if any(a.arg == "args" for a in node.args.args) and node.name.endswith("from_args"):
+                    bad.append(f"{module}.{node.name}")
+    assert not bad, f"argparse objects below the CLI layer: {sorted(set(bad))}"
+
+
+def test_the_walker_sees_function_local_imports(tmp_path):
+    """The walker itself: a function-local import is an edge, ``from pkg import submodule`` is
+    an edge to the submodule, a relative import resolves against the package."""
+    mods = {"parta2.a": tmp_path / "a.py", "parta2.b": tmp_path / "b.py",
+            "parta2.pkg": tmp_path / "pkg" / "__init__.py", "parta2.pkg.c": tmp_path / "pkg" / "c.py"}
+    (tmp_path / "pkg").mkdir()
+    mods["parta2.a"].write_text("def f():\n    from parta2 import b\n    from .pkg import c\n")
+    mods["parta2.pkg"].write_text("from . import c\nfrom ..a import f\n")
+    assert _imports("parta2.a", mods["parta2.a"], mods) == {"parta2.b", "parta2.pkg.c"}
+    assert _imports("parta2.pkg", mods["parta2.pkg"], mods) == {"parta2.pkg.c", "parta2.a"}
+    graph = {"x": {"y"}, "y": {"z"}, "z": {"x"}, "w": {"x"}}
+    assert _cycles(graph) == [["x", "y", "z"]]
+
+
+@pytest.mark.parametrize("needle", ["o.dimensions[2], o.dimensions[0], o.dimensions[1]"])
+def test_the_kitti_label_conversion_is_written_once(needle):
+    hits = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*.py") if needle in p.read_text()]
+    assert len(hits) == 1, f"the KITTI label -> LiDAR box reorder appears in {hits}"
