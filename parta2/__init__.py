@@ -4,7 +4,7 @@ The public Python entry point is :class:`parta2.Detector` (imported lazily so
 that ``import parta2`` stays cheap for the CLI and the data tools).
 """
 
-__version__ = "0.1.0"
+from parta2.version import __version__
 
 __all__ = ["Detector", "__version__"]
 

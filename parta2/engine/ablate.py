@@ -81,6 +81,11 @@ from parta2.engine.ablate_settings import (  # noqa: F401
     select_settings,
     setting_config,
 )
+from parta2.engine.build import default_components, model_from_checkpoint
+from parta2.engine.checkpoint import load_checkpoint
+from parta2.engine.config import config_to_dict
+from parta2.engine.evaluate import evaluate_model
+from parta2.engine.train import train
 from parta2.errors import ConfigError, Parta2Error
 from parta2.machine import cpu_name
 
@@ -95,7 +100,6 @@ __all__ = [
     "compare",
     "summary",
     "render_markdown",
-    "ablate_from_args",
 ]
 
 
@@ -114,8 +118,6 @@ def _train_frames(data_root: Path) -> int:
 
 
 def _done_steps(run_dir: Path) -> int:
-    from parta2.engine.checkpoint import load_checkpoint
-
     last = run_dir / "checkpoints" / "last.pt"
     if not last.is_file():
         return 0
@@ -129,11 +131,6 @@ def run_setting(setting: Setting, cfg, data_root: Path, run_dir: Path, budget: i
 
     ``name``: the record's key (default the setting's name; ``<name>_seed<k>`` for a replicate).
     """
-    from parta2.engine.config import config_to_dict
-    from parta2.engine.evaluate import evaluate_model
-    from parta2.engine.inference import model_from_checkpoint
-    from parta2.engine.train import default_components, train
-
     comps = components or default_components()
     record_path = run_dir / "ablation_record.json"
     cfg_dict = _plain(config_to_dict(cfg))
@@ -262,8 +259,6 @@ def _with_others(records: dict[str, dict], out_dir: Path, budget: int, base_conf
     """``records`` plus the finished records of other runs in ``OUT/runs`` (settings and
     their ``_seed<k>`` replicates) with the same budget and config (another ``parta2
     ablate`` into the same ``OUT``), in table order: by setting, then seed."""
-    from parta2.engine.config import config_to_dict
-
     merged = dict(records)
     runs = out_dir / "runs"
     for path in sorted(runs.glob("*/ablation_record.json")) if runs.is_dir() else []:
@@ -321,33 +316,3 @@ def _meta(data_root: Path, budget: int, base_config, overrides, cfg, n_train: in
         "date": time.strftime("%Y-%m-%d %H:%M"), "finished": False,
         "schedule_steps": cfg.train.epochs * max(math.ceil(n_train / cfg.train.batch_size), 1),
     }
-
-
-# --------------------------------------------------------------------------- comparing
-
-
-def _parse_seeds(text: str | None) -> list[int] | None:
-    if text is None or not text.strip():
-        return None
-    try:
-        return [int(t) for t in text.split(",") if t.strip()]
-    except ValueError:
-        raise ConfigError(f"--seeds: expected comma-separated integers, got {text!r}") from None
-
-
-def ablate_from_args(args) -> int:
-    """``parta2 ablate`` (see ``parta2.cli``)."""
-    import shlex
-    import sys
-
-    result = run_ablation(
-        Path(args.data), Path(args.out), budget=int(args.budget), base_config=args.config,
-        settings=args.settings, overrides=list(args.overrides or []),
-        seeds=_parse_seeds(getattr(args, "seeds", None)),
-        device=getattr(args, "device", None),
-        command="parta2 " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
-    )
-    print((Path(args.out) / "ablation.md").read_text())
-    print(f"wrote {Path(args.out) / 'ablation.md'} and ablation.json "
-          f"({len(result['settings'])} settings)")
-    return 0

@@ -41,8 +41,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from parta2 import __version__
 from parta2.errors import CheckpointError
+from parta2.version import __version__
 
 __all__ = [
     "CHECKPOINT_FORMAT",

@@ -27,7 +27,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from parta2.data.database import build_database
+from parta2.data.kitti import read_split
+from parta2.data.synthetic import generate_dataset
+from parta2.engine.config import load_config
+from parta2.engine.evaluate import evaluate_checkpoint, summary_lines
+from parta2.engine.inference import Detector
+from parta2.engine.train import train
 from parta2.errors import Parta2Error
+from parta2.viz.pictures import write_pictures
+from parta2.viz.sources import viz_frames
 
 __all__ = ["DemoPlan", "FULL", "FAST", "run_demo"]
 
@@ -86,28 +95,18 @@ PICTURE_SCORE_THRESHOLD = 0.3
 
 
 def _pictures(out: Path, checkpoint: Path, data: Path, plan: DemoPlan) -> list[Path]:
-    """BEV pictures (``parta2 viz``) of the first val frames with the checkpoint's detections."""
-    from argparse import Namespace
-
-    from parta2.data.kitti import read_split
-    from parta2.viz.bev import viz_from_args
-
+    """BEV pictures (as ``parta2 viz``) of the first val frames with the checkpoint's detections."""
     ids = read_split(data / "ImageSets" / "val.txt")[: plan.pictures]
-    viz_from_args(Namespace(checkpoint=str(checkpoint), det=None, data=str(data), split="val",
-                            frames=",".join(ids), out=str(out), html=True,
-                            score_threshold=PICTURE_SCORE_THRESHOLD))
+    detector = Detector.from_checkpoint(checkpoint)
+    write_pictures(viz_frames(data, "val", ids, detect=detector.detect,
+                              min_score=PICTURE_SCORE_THRESHOLD,
+                              point_cloud_range=detector.cfg.data.point_cloud_range),
+                   out, html=True)
     return [out / f"{i}_bev.png" for i in ids]
 
 
 def run_demo(out: Path, fast: bool = False) -> int:
     """Synthesise, train, evaluate and draw (see the module doc); returns 0."""
-    from parta2.data.database import build_database
-    from parta2.data.synthetic import generate_dataset
-    from parta2.engine.config import load_config
-    from parta2.engine.evaluate import evaluate_model, summary_lines
-    from parta2.engine.inference import model_from_checkpoint
-    from parta2.engine.train import default_components, train
-
     plan = FAST if fast else FULL
     out = Path(out)
     t0 = time.perf_counter()
@@ -126,12 +125,7 @@ def run_demo(out: Path, fast: bool = False) -> int:
     checkpoint = result.last_checkpoint
 
     print(f"[3/4] evaluating {checkpoint.name} on val -> {out / 'eval'}")
-    comps = default_components()
-    model, run_cfg = model_from_checkpoint(checkpoint, device="cpu")
-    val = comps.build_dataset(run_cfg, data, "val", False)
-    metrics = evaluate_model(model, run_cfg, val, out_dir=out / "eval",
-                             make_loader=comps.make_loader, batch_size=run_cfg.train.batch_size,
-                             num_workers=run_cfg.train.num_workers)
+    metrics = evaluate_checkpoint(checkpoint, data, "val", out / "eval", device="cpu")
     table = (out / "eval" / "kitti_table.txt")
     if table.is_file():
         shutil.copyfile(table, out / "kitti_table.txt")

@@ -38,6 +38,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from parta2.engine.build import default_components, model_from_checkpoint
 from parta2.errors import ConfigError
 from parta2.eval.recall import PartErrorAccumulator, RecallAccumulator
 from parta2.structures import Detections
@@ -45,10 +46,10 @@ from parta2.structures import Detections
 __all__ = [
     "detections_to_kitti",
     "evaluate_model",
+    "evaluate_checkpoint",
     "flatten_metrics",
     "metric_names",
     "select_metric",
-    "evaluate_from_args",
 ]
 
 _DIFFS = ("easy", "moderate", "hard")
@@ -134,12 +135,6 @@ def check_metric_name(key: str, classes: list[str]) -> None:
                           f"(e.g. {classes[0]}/AP_R40/3d/moderate, recall/{classes[0]}/0.7/100)")
 
 
-def _default_make_loader(dataset, cfg, batch_size, num_workers, sampler=None):
-    from parta2.engine.train import default_components
-
-    return default_components().make_loader(dataset, cfg, batch_size, num_workers, sampler)
-
-
 @torch.no_grad()
 def evaluate_model(
     model: nn.Module,
@@ -168,7 +163,7 @@ def evaluate_model(
     """
     device = torch.device(device) if device is not None else next(model.parameters()).device
     classes = list(cfg.class_names)
-    make_loader = make_loader or _default_make_loader
+    make_loader = make_loader or default_components().make_loader
     loader = make_loader(dataset, cfg, batch_size, num_workers, None)
     out_dir = Path(out_dir) if out_dir is not None else None
     if out_dir is not None:
@@ -227,6 +222,23 @@ def evaluate_model(
     return result
 
 
+def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, split: str,
+                        out_dir: str | Path, *, device: str | None = None) -> dict:
+    """:func:`evaluate_model` of a checkpoint's model on ``split`` of a KITTI-layout
+    ``data_root``, with the run config's batch size and loader workers (``parta2 evaluate``).
+
+    Args:
+        device: default cuda if available, else cpu.
+    Returns:
+        the metrics.json content (also written to ``out_dir``).
+    """
+    model, cfg = model_from_checkpoint(checkpoint, device=device)
+    comps = default_components()
+    dataset = comps.build_dataset(cfg, Path(data_root), split, False)
+    return evaluate_model(model, cfg, dataset, out_dir=out_dir, make_loader=comps.make_loader,
+                          batch_size=cfg.train.batch_size, num_workers=cfg.train.num_workers)
+
+
 def _add_stage_one(recall: dict, part: dict, frame, det: Detections) -> None:
     """Feed one frame's proposals and point outputs to the per-class accumulators."""
     names = np.asarray(frame.gt_names)
@@ -274,19 +286,3 @@ def summary_lines(result: dict) -> list[str]:
         lines.append(f"{result['num_frames']} frames, {result['seconds_per_frame']:.3f} s/frame "
                      "(model forward)")
     return lines
-
-
-def evaluate_from_args(args) -> int:
-    """``parta2 evaluate`` (see ``parta2.cli``)."""
-    from parta2.engine.inference import model_from_checkpoint
-    from parta2.engine.train import default_components
-
-    model, cfg = model_from_checkpoint(args.checkpoint, device=args.device)
-    comps = default_components()
-    dataset = comps.build_dataset(cfg, Path(args.data), args.split, False)
-    out = Path(args.out)
-    result = evaluate_model(model, cfg, dataset, out_dir=out, make_loader=comps.make_loader,
-                            batch_size=cfg.train.batch_size, num_workers=cfg.train.num_workers)
-    print("\n".join(summary_lines(result)))
-    print(f"results: {out / 'data'}  metrics: {out / 'metrics.json'}")
-    return 0

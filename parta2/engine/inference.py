@@ -1,4 +1,4 @@
-"""Inference on raw point clouds: the :class:`Detector` API and ``parta2 detect``.
+"""Inference on raw point clouds: the :class:`Detector` API.
 
 >>> from parta2 import Detector
 >>> det = Detector.from_checkpoint("runs/x/checkpoints/best.pt")
@@ -10,20 +10,14 @@ data config: camera-FOV crop (only when a calibration is given and the config
 crops; without one every point in range is used), range crop, voxelisation
 (``parta2.data.pipeline``), then the model in eval mode.
 
-``parta2 detect --checkpoint CKPT FILE... --out DIR [--calib FILE] [--format
-kitti|json]`` reads .bin/.npy/.pcd files (``parta2.data.pointcloud_io``) and
-writes one file per input named after it: a KITTI result file
-(camera frame; needs ``--calib``) or JSON (LiDAR frame: ``{"source",
-"frame": "lidar", "box_format": "x y z dx dy dz heading", "boxes", "scores",
-"labels", "names"}``). Asked for KITTI without a calibration it writes JSON
-and says so.
+:func:`detections_to_json` is the LiDAR-frame JSON that ``parta2 detect``
+(``parta2.cli.detect``) writes: ``{"source", "frame": "lidar", "box_format":
+"x y z dx dy dz heading", "boxes", "scores", "labels", "names"}``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,45 +25,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from parta2.engine.checkpoint import load_checkpoint, load_model_state
-from parta2.engine.config import Config, config_from_dict
-from parta2.errors import CheckpointError, ConfigError, DataFormatError
+from parta2.engine.build import model_from_checkpoint
+from parta2.engine.config import Config
+from parta2.errors import DataFormatError
 from parta2.structures import Detections, Frame
 
-__all__ = ["Detector", "model_from_checkpoint", "detect_from_args"]
-
-
-def model_from_checkpoint(
-    path: str | Path, device: str | torch.device | None = None,
-    build_model: Callable[[Config], nn.Module] | None = None,
-) -> tuple[nn.Module, Config]:
-    """The eval-mode model of a checkpoint and its run config.
-
-    Args:
-        device: default cuda if available, else cpu.
-        build_model: ``(cfg) -> nn.Module`` (default ``parta2.model.build_model``).
-    Raises:
-        CheckpointError: unreadable checkpoint, a config this parta2 cannot read,
-            or weights that do not fit the model.
-    """
-    from parta2.engine.distributed import pick_device
-
-    ckpt = load_checkpoint(path)
-    try:
-        cfg = config_from_dict(ckpt["config"])
-    except ConfigError as exc:
-        raise CheckpointError(f"{path}: the checkpoint's config is not valid here: {exc}") from exc
-    if list(ckpt["class_names"]) != cfg.class_names:
-        raise CheckpointError(f"{path}: class names {ckpt['class_names']} differ from the "
-                              f"config's {cfg.class_names}")
-    if build_model is None:
-        from parta2.engine.train import default_components
-
-        build_model = default_components().build_model
-    model = build_model(cfg)
-    load_model_state(model, ckpt, source=path)
-    device = pick_device(str(device) if device is not None else None)
-    return model.to(device).eval(), cfg
+__all__ = ["Detector", "detections_to_json"]
 
 
 class Detector:
@@ -153,48 +114,3 @@ def detections_to_json(det: Detections, source: str) -> dict:
         "labels": det.labels.tolist(),
         "names": det.label_names,
     }
-
-
-def _output_names(inputs: list[Path]) -> list[str]:
-    """One output stem per input: the file stem, or ``stem_ext`` where stems collide."""
-    stems = [p.stem for p in inputs]
-    return [s if stems.count(s) == 1 else f"{s}_{p.suffix.lstrip('.')}" for s, p in zip(stems, inputs)]
-
-
-def detect_from_args(args) -> int:
-    """``parta2 detect`` (see ``parta2.cli``)."""
-    from parta2.data.pointcloud_io import read_points
-    from parta2.engine.evaluate import detections_to_kitti
-
-    inputs = [Path(p) for p in args.inputs]
-    for p in inputs:
-        if not p.is_file():
-            raise FileNotFoundError(f"no such point-cloud file: {p}")
-    detector = Detector.from_checkpoint(args.checkpoint, device=args.device)
-    calib = None
-    if args.calib:
-        from parta2.data.kitti import read_calib
-
-        calib = read_calib(args.calib)
-    fmt = args.format
-    if fmt == "kitti" and calib is None:
-        print("parta2 detect: no --calib given, so KITTI camera-frame labels cannot be written; "
-              "writing LiDAR-frame JSON instead")
-        fmt = "json"
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    total = 0
-    for path, stem in zip(inputs, _output_names(inputs)):
-        det = detector.detect(read_points(path), calib=calib, frame_id=stem)
-        total += len(det)
-        if fmt == "kitti":
-            from parta2.data.kitti import DEFAULT_IMAGE_SIZE, write_label
-
-            target = out / f"{stem}.txt"
-            write_label(target, detections_to_kitti(det, calib, tuple(DEFAULT_IMAGE_SIZE)))
-        else:
-            target = out / f"{stem}.json"
-            target.write_text(json.dumps(detections_to_json(det, str(path)), indent=1))
-        print(f"{path}: {len(det)} detections -> {target}")
-    print(f"{len(inputs)} file(s), {total} detections, written to {out}")
-    return 0

@@ -30,7 +30,6 @@ import math
 import signal
 import threading
 import time
-from collections.abc import Callable
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +41,7 @@ from torch import nn
 from tqdm import tqdm
 
 from parta2.engine import distributed as D
+from parta2.engine.build import Components, default_components
 from parta2.engine.checkpoint import (
     atomic_copy,
     capture_rng_state,
@@ -51,74 +51,30 @@ from parta2.engine.checkpoint import (
     save_checkpoint,
     unwrap_model,
 )
-from parta2.engine.config import Config, TrainConfig, config_to_dict, load_config, save_config
+from parta2.engine.config import Config, TrainConfig, config_to_dict, save_config
+from parta2.engine.evaluate import (
+    check_metric_name,
+    evaluate_model,
+    flatten_metrics,
+    select_metric,
+)
+from parta2.engine.precise_bn import bn_layers, update_bn_stats
 from parta2.engine.runlog import RunLog
 from parta2.engine.sampler import SeededSampler, derive_seed
 from parta2.errors import CheckpointError, Parta2Error
 
 __all__ = [
-    "Components",
     "TrainResult",
     "TrainingError",
-    "default_components",
     "build_optimizer",
     "build_scheduler",
     "seed_everything",
     "train",
-    "train_from_args",
 ]
 
 
 class TrainingError(Parta2Error):
     """Training cannot go on (e.g. too many non-finite losses in a row)."""
-
-
-# --------------------------------------------------------------------------- components
-
-
-@dataclass
-class Components:
-    """What a run is built from. The defaults are parta2's model and KITTI data;
-    tests substitute small stand-ins honouring the same interfaces.
-
-    Attributes:
-        build_model: ``(cfg) -> nn.Module`` whose ``forward(batch)`` returns
-            ``structures.Losses`` in train mode and ``list[Detections]`` in eval mode.
-        build_dataset: ``(cfg, root, split, training) -> Dataset`` of
-            ``structures.Frame``; ``set_epoch(epoch)`` selects the epoch's
-            augmentation draws (which must depend only on (seed, epoch, index)).
-        make_loader: ``(dataset, cfg, batch_size, num_workers, sampler) -> DataLoader``
-            of ``structures.Batch`` (``None`` for an evaluation batch of only bad
-            frames); ``sampler`` None means the dataset order.
-    """
-
-    build_model: Callable[[Config], nn.Module]
-    build_dataset: Callable[[Config, Path, str, bool], Any]
-    make_loader: Callable[..., Any]
-
-
-def _build_model(cfg: Config) -> nn.Module:
-    from parta2.model import build_model
-
-    return build_model(cfg.model, cfg.class_names)
-
-
-def _build_dataset(cfg: Config, root: Path, split: str, training: bool):
-    from parta2.data.kitti import KittiDataset
-
-    return KittiDataset(root, split, cfg.class_names, cfg.data, training=training)
-
-
-def _make_loader(dataset, cfg: Config, batch_size: int, num_workers: int, sampler=None):
-    from parta2.data.kitti.dataset import make_dataloader
-
-    return make_dataloader(dataset, cfg.data, batch_size, shuffle=False, num_workers=num_workers,
-                           seed=cfg.train.seed, sampler=sampler)
-
-
-def default_components() -> Components:
-    """parta2's model (``parta2.model.build_model``), ``KittiDataset`` and its ``make_dataloader``."""
-    return Components(_build_model, _build_dataset, _make_loader)
 
 
 # --------------------------------------------------------------------------- optimisation
@@ -258,8 +214,6 @@ class _Trainer:
 
     def build(self) -> None:
         cfg, tcfg = self.cfg, self.tcfg
-        from parta2.engine.evaluate import check_metric_name
-
         check_metric_name(tcfg.best_metric, cfg.class_names)
         if tcfg.deterministic:
             torch.use_deterministic_algorithms(True)
@@ -368,8 +322,6 @@ class _Trainer:
         if not split:
             return
         if self.dist.is_main:
-            from parta2.engine.evaluate import evaluate_model, flatten_metrics, select_metric
-
             rng = capture_rng_state()  # evaluation must not move the training streams
             dataset = self.components.build_dataset(self.cfg, self.data_root, split, False)
             result = evaluate_model(
@@ -396,8 +348,6 @@ class _Trainer:
         """Re-estimate the BN running statistics (``parta2.engine.precise_bn``) over
         ``train.precise_bn_batches`` fixed training batches of this epoch, without touching
         the training RNG streams; every process takes part (statistics averaged)."""
-        from parta2.engine.precise_bn import bn_layers, update_bn_stats
-
         tcfg = self.tcfg
         if tcfg.precise_bn_batches <= 0 or not bn_layers(self.model):
             return
@@ -597,19 +547,3 @@ def train(
         return trainer.run(resume, max_steps)
     finally:
         trainer.dist.shutdown()
-
-
-def train_from_args(args) -> int:
-    """``parta2 train`` (see ``parta2.cli``)."""
-    overrides = list(args.overrides or [])
-    if args.epochs is not None:
-        overrides.append(f"train.epochs={args.epochs}")
-    if args.batch_size is not None:
-        overrides.append(f"train.batch_size={args.batch_size}")
-    cfg = load_config(args.config, overrides)
-    result = train(cfg, Path(args.data), Path(args.out), resume=args.resume, device=args.device)
-    if result.finished and result.rank == 0:
-        print(f"run folder: {result.run_dir}  (last: {result.last_checkpoint}"
-              + (f", best: {result.best_checkpoint})" if result.best_checkpoint else ")"))
-    return 0
-

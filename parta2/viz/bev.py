@@ -13,8 +13,8 @@ with x (forward) pointing up and y (left) pointing left; axes are in metres.
   ``name score`` beside them; proposals thin, dashed, blue; every box has a
   heading mark, a line from its centre to the middle of its front face.
 
-``viz_from_args`` is the ``parta2 viz`` command: see :mod:`parta2.viz.sources`
-for where the frames and detections come from.
+:mod:`parta2.viz.sources` says where the frames and detections come from,
+:mod:`parta2.viz.pictures` writes a folder of them (``parta2 viz``).
 
 Shape shorthand: N points, K boxes.
 """
@@ -42,7 +42,7 @@ from parta2.viz.common import (
     to_numpy,
 )
 
-__all__ = ["draw_bev", "bev_corners", "viz_from_args", "DEFAULT_SIZE", "DEFAULT_RANGE"]
+__all__ = ["draw_bev", "bev_corners", "DEFAULT_SIZE", "DEFAULT_RANGE"]
 
 DEFAULT_SIZE = (1000, 900)  # (width, height) pixels of a picture
 DEFAULT_RANGE = (0.0, -40.0, 70.4, 40.0)  # (x0, y0, x1, y1) metres: DESIGN.md §4 input range
@@ -245,47 +245,3 @@ def _label_boxes(ax, boxes: np.ndarray, scores: np.ndarray | None, names: list[s
             continue
         ax.text(cy, cx, text, color=colors[i], fontsize=6, ha="right", va="bottom", clip_on=True)
 
-
-# --------------------------------------------------------------------------- the command
-
-
-def viz_from_args(args) -> int:
-    """``parta2 viz`` (arguments: see ``parta2.cli``).
-
-    For each frame (``--frames`` or the first 4 of ``--split``) writes
-    ``OUT/<frame>_bev.png`` and, with ``--html``, ``OUT/<frame>.html``.
-    Detections come from ``--checkpoint`` (run here; points coloured by the
-    predicted part locations) or ``--det`` (KITTI result files; points in GT
-    boxes coloured by their ground-truth part locations); with neither, the
-    ground truth alone is drawn. The checkpoint's stage-I proposals go into
-    the HTML page only (a toggle, off at first), not into the PNG.
-    ``--score-threshold`` leaves out the detections scoring below it.
-    """
-    from parta2.viz.sources import frame_ids, viz_frames
-
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    ids = frame_ids(Path(args.data), args.split, args.frames)
-    count = 0
-    for vf in viz_frames(Path(args.data), args.split, ids, checkpoint=args.checkpoint,
-                         det_dir=args.det, min_score=float(getattr(args, "score_threshold", 0.0))):
-        png = draw_bev(vf.points, gt_boxes=vf.gt_boxes, pred_boxes=vf.pred_boxes,
-                       scores=vf.pred_scores, labels=vf.pred_names, part_locs=vf.part_locs,
-                       fg_scores=vf.fg_scores, point_cloud_range=vf.point_cloud_range,
-                       title=vf.title,
-                       out_path=out / f"{vf.frame_id}_bev.png")
-        written = [png]
-        if args.html:
-            from parta2.viz.html import write_html
-
-            written.append(write_html(
-                out / f"{vf.frame_id}.html", vf.points, gt_boxes=vf.gt_boxes,
-                pred_boxes=vf.pred_boxes, scores=vf.pred_scores, labels=vf.pred_names,
-                part_locs=vf.part_locs, fg_scores=vf.fg_scores, proposals=vf.proposals,
-                title=vf.title))
-        count += 1
-        print(f"{vf.frame_id}: {len(vf.gt_boxes)} GT, "
-              f"{0 if vf.pred_boxes is None else len(vf.pred_boxes)} predicted -> "
-              + ", ".join(str(p) for p in written))
-    print(f"{count} frame(s) drawn in {out}")
-    return 0

@@ -2,16 +2,17 @@
 
 A :class:`VizFrame` holds one frame ready to draw, in the LiDAR frame:
 
-- the points: with ``--checkpoint``, the stage-I points the model saw (voxel
+- the points: with a detector, the stage-I points the model saw (voxel
   centres, after its FOV and range crops) with their predicted part
   locations and foreground scores; otherwise the velodyne points inside the
-  camera FOV and the default input range (DESIGN.md §4), the points inside
+  camera FOV and the input range (default DESIGN.md §4), the points inside
   a GT box carrying their *ground-truth* part location (so a ``--det`` or
   GT-only picture still shows the part colouring, labelled as GT);
 - the labelled boxes (every class but DontCare), converted from the camera
   frame once (``parta2.geometry.boxes_camera_to_lidar``);
-- the predicted boxes: run by ``parta2.engine.inference.Detector`` or read
-  from KITTI result files (a frame without a result file has none).
+- the predicted boxes: from a detect function the caller builds (the command
+  passes ``Detector.detect`` of a checkpoint; viz never runs the engine itself)
+  or read from KITTI result files (a frame without a result file has none).
 
 Shape shorthand: N points, M GT boxes, K detections, R proposals.
 """
@@ -19,7 +20,7 @@ Shape shorthand: N points, M GT boxes, K detections, R proposals.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,11 +28,17 @@ import numpy as np
 import torch
 
 from parta2.errors import ConfigError, DataFormatError
+from parta2.structures import Detections
 
-__all__ = ["VizFrame", "frame_ids", "viz_frames", "kitti_boxes_to_lidar", "gt_part_locations",
-           "DEFAULT_FRAMES"]
+__all__ = ["VizFrame", "DetectFn", "frame_ids", "check_sources", "viz_frames",
+           "kitti_boxes_to_lidar", "gt_part_locations", "DEFAULT_FRAMES"]
 
 DEFAULT_FRAMES = 4  # frames drawn when --frames is not given (the first ones of the split)
+
+#: ``detect(points (N, 4), calib=, image_size=(h, w), frame_id=) -> Detections`` of one
+#: frame (LiDAR boxes; stage-I ``point_coords`` / ``point_part_locs`` / ``point_seg_scores``
+#: and ``proposals`` drawn when present), e.g. ``parta2.engine.inference.Detector.detect``
+DetectFn = Callable[..., Detections]
 
 
 @dataclass
@@ -151,47 +158,54 @@ def _cropped(points: np.ndarray, calib, size, point_cloud_range: Sequence[float]
     return points[fov_mask(points, calib, size) & range_mask(points, point_cloud_range)]
 
 
-def viz_frames(root: Path, split: str, ids: Sequence[str], checkpoint: str | None = None,
-               det_dir: str | None = None, min_score: float = 0.0) -> Iterator[VizFrame]:
-    """The frames ``ids`` of ``root``/``split`` with detections from ``checkpoint`` or ``det_dir``.
+def check_sources(detect: bool, det_dir: str | None, min_score: float) -> None:
+    """Raise ConfigError for detection sources :func:`viz_frames` refuses (callers check
+    before building a detector).
 
-    ``min_score`` drops the detections scoring below it from the picture (the title says
-    so); 0 draws every detection the model or the result file gives.
-
-    Raises:
-        ConfigError: both ``checkpoint`` and ``det_dir`` given, ``det_dir`` is not a
-            folder, or ``min_score`` is not a finite number >= 0.
-        DataFormatError: a frame's files are missing or malformed.
+    Args:
+        detect: whether a detect function will be given.
     """
-    from parta2.data.config import DataConfig
-    from parta2.data.kitti.dataset import split_dir_and_ids
-
-    if checkpoint and det_dir:
+    if detect and det_dir:
         raise ConfigError("parta2 viz: give either --checkpoint or --det, not both")
     if not (math.isfinite(min_score) and min_score >= 0):
         raise ConfigError(f"parta2 viz: --score-threshold must be a finite number >= 0, "
                           f"got {min_score}")
     if det_dir and not Path(det_dir).is_dir():
         raise ConfigError(f"parta2 viz: --det {det_dir}: not a folder")
+
+
+def viz_frames(root: Path, split: str, ids: Sequence[str], detect: DetectFn | None = None,
+               det_dir: str | None = None, min_score: float = 0.0,
+               point_cloud_range: Sequence[float] | None = None) -> Iterator[VizFrame]:
+    """The frames ``ids`` of ``root``/``split`` with detections from ``detect`` or ``det_dir``.
+
+    ``min_score`` drops the detections scoring below it from the picture (the title says
+    so); 0 draws every detection the model or the result file gives.
+    ``point_cloud_range``: the view and crop ``(x0, y0, z0, x1, y1, z1)`` (the detector's
+    input range; default ``DataConfig``'s).
+
+    Raises:
+        ConfigError: see :func:`check_sources`.
+        DataFormatError: a frame's files are missing or malformed.
+    """
+    from parta2.data.config import DataConfig
+    from parta2.data.kitti.dataset import split_dir_and_ids
+
+    check_sources(detect is not None, det_dir, min_score)
     try:
         data_dir, _ = split_dir_and_ids(root, split)
     except DataFormatError:
         data_dir = Path(root) / ("testing" if split == "test" else "training")
-    detector = None
-    pcr = tuple(DataConfig().point_cloud_range)
-    if checkpoint:
-        from parta2.engine.inference import Detector
-
-        detector = Detector.from_checkpoint(checkpoint)
-        pcr = tuple(detector.cfg.data.point_cloud_range)
+    pcr = tuple(point_cloud_range if point_cloud_range is not None
+                else DataConfig().point_cloud_range)
 
     for fid in ids:
         points, calib, size, objects = _read_frame(data_dir, fid)
         gt = kitti_boxes_to_lidar(objects, calib)
         vf = VizFrame(frame_id=fid, points=points, gt_boxes=gt, gt_names=[o.type for o in objects],
                       point_cloud_range=pcr)
-        if detector is not None:
-            det = detector.detect(points, calib=calib, image_size=size, frame_id=fid)
+        if detect is not None:
+            det = detect(points, calib=calib, image_size=size, frame_id=fid)
             vf.pred_boxes = det.boxes.double().numpy()
             vf.pred_scores = det.scores.double().numpy()
             vf.pred_names = det.label_names

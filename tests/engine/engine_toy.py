@@ -24,7 +24,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader
 
-from parta2.engine.train import Components
+from parta2.engine.build import Components
 from parta2.structures import Batch, Detections, Frame, Losses
 
 
@@ -139,7 +139,7 @@ class ToyCollator:
 
 def toy_model_on_real_data(nan_after: int | None = None) -> Components:
     """The toy model with parta2's KittiDataset and DataLoader (real frames, real collate)."""
-    from parta2.engine.train import default_components
+    from parta2.engine.build import default_components
 
     real = default_components()
     return Components(lambda cfg: ToyModel(nan_after=nan_after), real.build_dataset,

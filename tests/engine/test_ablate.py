@@ -173,7 +173,8 @@ def test_seed_replicates_are_paired_with_the_reference_at_the_same_seed():
 
 
 def test_seed_jobs_and_finished_replicates_are_found(tmp_path):
-    from parta2.engine.ablate import _jobs, _parse_seeds, _plain, _with_others
+    from parta2.cli.ablate import _parse_seeds
+    from parta2.engine.ablate import _jobs, _plain, _with_others
     from parta2.engine.config import config_to_dict
 
     chosen = select_settings("full,full_seed1,fc")

@@ -12,13 +12,13 @@ import json
 import pytest
 from engine_toy import ToyModel
 
-import parta2.engine.train as engine_train
+import parta2.engine.build as engine_build
 from parta2.engine.demo import run_demo
 from parta2.errors import Parta2Error
 
 
 def test_fast_demo_end_to_end(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(engine_train, "_build_model", lambda cfg: ToyModel())
+    monkeypatch.setattr(engine_build, "_build_model", lambda cfg: ToyModel())
     out = tmp_path / "demo"
     assert run_demo(out, fast=True) == 0
     text = capsys.readouterr().out

@@ -9,7 +9,7 @@ import pytest
 import torch
 from engine_toy import ToyModel, toy_components, toy_config
 
-import parta2.engine.train as engine_train
+import parta2.engine.build as engine_build
 from parta2.cli import main
 from parta2.data.kitti import read_velodyne
 from parta2.data.pointcloud_io import write_pcd
@@ -28,7 +28,7 @@ def toy_checkpoint(tmp_path_factory):
 @pytest.fixture
 def toy_builder(monkeypatch):
     """`parta2 detect` builds the toy model instead of Part-A2 (the checkpoint holds a toy)."""
-    monkeypatch.setattr(engine_train, "_build_model", lambda cfg: ToyModel())
+    monkeypatch.setattr(engine_build, "_build_model", lambda cfg: ToyModel())
 
 
 @pytest.fixture

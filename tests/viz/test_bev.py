@@ -8,9 +8,10 @@ import torch
 from viz_helpers import CAR, read_png, scene
 
 from parta2.cli import main as cli_main
+from parta2.cli.viz import viz_from_args
 from parta2.errors import ConfigError
 from parta2.structures import Detections
-from parta2.viz.bev import DEFAULT_SIZE, bev_corners, draw_bev, viz_from_args
+from parta2.viz.bev import DEFAULT_SIZE, bev_corners, draw_bev
 from parta2.viz.sources import gt_part_locations
 
 RANGE = (0.0, -20.0, -3.0, 45.0, 20.0, 1.0)

@@ -1,10 +1,12 @@
 """The ``parta2`` command: parses arguments and calls the library.
 
+The command layer: the only code in parta2 that sees an ``argparse.Namespace``.
 Each subcommand is a small function that imports what it needs lazily (so
-``parta2 --help`` is instant) and calls one library function with plain
-arguments. User-facing errors (:class:`~parta2.errors.Parta2Error`, bad
-files) print one line and exit 1; a subcommand that is not built yet says so
-and exits 2.
+``parta2 --help`` is instant) and calls library functions with plain
+arguments; the longer ones live in a module of this package each
+(``cli.train``, ``cli.evaluate``, ``cli.detect``, ``cli.viz``, ``cli.ablate``).
+User-facing errors (:class:`~parta2.errors.Parta2Error`, bad files) print one
+line and exit 1; a subcommand that is not built yet says so and exits 2.
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ import json
 import sys
 from pathlib import Path
 
-from parta2 import __version__
 from parta2.errors import Parta2Error
+from parta2.version import __version__
 
 EXIT_ERROR = 1
 EXIT_NOT_BUILT = 2
@@ -88,27 +90,27 @@ def cmd_eval(args) -> int:
 
 
 def cmd_train(args) -> int:
-    train_main = _need("parta2.engine.train", "train_from_args")
+    train_main = _need("parta2.cli.train", "train_from_args")
     return train_main(args)
 
 
 def cmd_evaluate(args) -> int:
-    evaluate_main = _need("parta2.engine.evaluate", "evaluate_from_args")
+    evaluate_main = _need("parta2.cli.evaluate", "evaluate_from_args")
     return evaluate_main(args)
 
 
 def cmd_detect(args) -> int:
-    detect_main = _need("parta2.engine.inference", "detect_from_args")
+    detect_main = _need("parta2.cli.detect", "detect_from_args")
     return detect_main(args)
 
 
 def cmd_viz(args) -> int:
-    viz_main = _need("parta2.viz.bev", "viz_from_args")
+    viz_main = _need("parta2.cli.viz", "viz_from_args")
     return viz_main(args)
 
 
 def cmd_ablate(args) -> int:
-    ablate_main = _need("parta2.engine.ablate", "ablate_from_args")
+    ablate_main = _need("parta2.cli.ablate", "ablate_from_args")
     return ablate_main(args)
 
 

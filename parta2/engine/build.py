@@ -1,0 +1,95 @@
+"""How a run's model, datasets and loaders are made, and a model rebuilt from a checkpoint.
+
+The one place that names the concrete model (``parta2.model.build_model``) and data
+(``KittiDataset`` and its ``make_dataloader``): training, evaluation, inference, the
+ablation and the demo take a :class:`Components` (default :func:`default_components`)
+or call :func:`model_from_checkpoint`, so tests can substitute stand-ins.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from parta2.data.kitti import KittiDataset
+from parta2.data.kitti.dataset import make_dataloader
+from parta2.engine.checkpoint import load_checkpoint, load_model_state
+from parta2.engine.config import Config, config_from_dict
+from parta2.engine.distributed import pick_device
+from parta2.errors import CheckpointError, ConfigError
+from parta2.model import build_model as build_parta2
+
+__all__ = ["Components", "default_components", "model_from_checkpoint"]
+
+
+@dataclass
+class Components:
+    """What a run is built from. The defaults are parta2's model and KITTI data;
+    tests substitute small stand-ins honouring the same interfaces.
+
+    Attributes:
+        build_model: ``(cfg) -> nn.Module`` whose ``forward(batch)`` returns
+            ``structures.Losses`` in train mode and ``list[Detections]`` in eval mode.
+        build_dataset: ``(cfg, root, split, training) -> Dataset`` of
+            ``structures.Frame``; ``set_epoch(epoch)`` selects the epoch's
+            augmentation draws (which must depend only on (seed, epoch, index)).
+        make_loader: ``(dataset, cfg, batch_size, num_workers, sampler) -> DataLoader``
+            of ``structures.Batch`` (``None`` for an evaluation batch of only bad
+            frames); ``sampler`` None means the dataset order.
+    """
+
+    build_model: Callable[[Config], nn.Module]
+    build_dataset: Callable[[Config, Path, str, bool], Any]
+    make_loader: Callable[..., Any]
+
+
+def _build_model(cfg: Config) -> nn.Module:
+    return build_parta2(cfg.model, cfg.class_names)
+
+
+def _build_dataset(cfg: Config, root: Path, split: str, training: bool):
+    return KittiDataset(root, split, cfg.class_names, cfg.data, training=training)
+
+
+def _make_loader(dataset, cfg: Config, batch_size: int, num_workers: int, sampler=None):
+    return make_dataloader(dataset, cfg.data, batch_size, shuffle=False, num_workers=num_workers,
+                           seed=cfg.train.seed, sampler=sampler)
+
+
+def default_components() -> Components:
+    """parta2's model (``parta2.model.build_model``), ``KittiDataset`` and its ``make_dataloader``."""
+    return Components(_build_model, _build_dataset, _make_loader)
+
+
+def model_from_checkpoint(
+    path: str | Path, device: str | torch.device | None = None,
+    build_model: Callable[[Config], nn.Module] | None = None,
+) -> tuple[nn.Module, Config]:
+    """The eval-mode model of a checkpoint and its run config.
+
+    Args:
+        device: default cuda if available, else cpu.
+        build_model: ``(cfg) -> nn.Module`` (default ``parta2.model.build_model``).
+    Raises:
+        CheckpointError: unreadable checkpoint, a config this parta2 cannot read,
+            or weights that do not fit the model.
+    """
+    ckpt = load_checkpoint(path)
+    try:
+        cfg = config_from_dict(ckpt["config"])
+    except ConfigError as exc:
+        raise CheckpointError(f"{path}: the checkpoint's config is not valid here: {exc}") from exc
+    if list(ckpt["class_names"]) != cfg.class_names:
+        raise CheckpointError(f"{path}: class names {ckpt['class_names']} differ from the "
+                              f"config's {cfg.class_names}")
+    if build_model is None:
+        build_model = default_components().build_model
+    model = build_model(cfg)
+    load_model_state(model, ckpt, source=path)
+    device = pick_device(str(device) if device is not None else None)
+    return model.to(device).eval(), cfg
