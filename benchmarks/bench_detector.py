@@ -45,7 +45,7 @@ from parta2.data.synthetic import generate_dataset
 from parta2.engine.config import load_config
 from parta2.engine.train import build_optimizer
 from parta2.model import roi_head as roi_head_mod
-from parta2.model.parta2 import build_model
+from parta2.model.builder import build_model
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "parta2_anchor_kitti.yaml"
 TARGET_INFER_MS = 800.0

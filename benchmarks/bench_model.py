@@ -47,6 +47,7 @@ sys.path.insert(0, str(ROOT))
 from parta2.config import from_dict, load_yaml  # noqa: E402
 from parta2.data.config import DataConfig  # noqa: E402
 from parta2.data.pipeline import collate  # noqa: E402
+from parta2.model.builder import build_model  # noqa: E402
 from parta2.model.config import ModelConfig  # noqa: E402
 from parta2.model.parta2 import PartA2  # noqa: E402
 from parta2.structures import Batch, Frame  # noqa: E402
@@ -83,7 +84,7 @@ def kitti_frames(seed: int = 0, half_fov_deg: float = 45.0) -> tuple[Frame, Data
 def kitti_model(variant: str, classes: list[str] | None = None) -> PartA2:
     raw = load_yaml(ROOT / "configs" / f"parta2_{variant}_kitti.yaml")["model"]
     raw["stage_one_only"] = True
-    return PartA2(from_dict(ModelConfig, raw), classes or CLASSES)
+    return build_model(from_dict(ModelConfig, raw), classes or CLASSES)
 
 
 # ----------------------------------------------------------------------------- timing
@@ -143,7 +144,7 @@ def _decode_time(model: PartA2, batch: Batch, runs: int) -> float:
     with torch.no_grad():
         unet = model.backbone(batch.voxel_features, batch.voxel_coords, batch.spatial_shape, batch.batch_size)
         pts = model.point_head(unet.point_features, batch.voxel_centers, batch.voxel_coords[:, 0])
-        if model.anchor_head is not None:
+        if model.cfg.variant == "anchor":
             spatial = model.rpn(model.bev(unet.encoded))
             preds = model.anchor_head(spatial)
             anchors = model.anchor_head.anchors(spatial, batch.point_cloud_range)

@@ -106,7 +106,7 @@ def make_points(n: int, seed: int = 0, base=None):
 
 
 def _proposal_head_params(model) -> int:
-    parts = ([model.bev, model.rpn, model.anchor_head] if model.anchor_head is not None
+    parts = ([model.bev, model.rpn, model.anchor_head] if model.cfg.variant == "anchor"
              else [model.free_head, model.point_head])
     return sum(p.numel() for m in parts for p in m.parameters())
 

@@ -10,10 +10,14 @@ __all__ = ["build_model", "PartA2", "ModelConfig"]
 
 
 def __getattr__(name: str):
-    if name in ("build_model", "PartA2"):
-        from parta2.model import parta2 as _m
+    if name == "build_model":
+        from parta2.model.builder import build_model
 
-        return getattr(_m, name)
+        return build_model
+    if name == "PartA2":
+        from parta2.model.parta2 import PartA2
+
+        return PartA2
     if name == "ModelConfig":
         from parta2.model.config import ModelConfig
 

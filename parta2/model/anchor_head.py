@@ -32,11 +32,16 @@ from torch import Tensor, nn
 from parta2.geometry.coders import ResidualCoder, add_sin_difference, direction_targets
 from parta2.model.anchor_assigner import AnchorTargets, assign_anchor_targets
 from parta2.model.anchors import AnchorCache, AnchorSet
-from parta2.model.config import AnchorClassConfig, AnchorHeadConfig
+from parta2.model.backbone import BEVEncoder, RPNBackbone2D, UNetOutput
+from parta2.model.config import AnchorClassConfig, AnchorHeadConfig, LossWeights
 from parta2.model.losses import sigmoid_focal_loss, smooth_l1, weighted_sum
-from parta2.model.point_head import FOCAL_PRIOR
+from parta2.model.point_head import FOCAL_PRIOR, PointTargets
+from parta2.model.proposal_head import Candidates, ProposalHead
+from parta2.model.proposal_layer import ProposalLayer
+from parta2.structures import Batch, Losses, PointOutputs, Proposals
 
-__all__ = ["AnchorPreds", "AnchorHead", "anchor_classes_for", "NUM_DIR_BINS"]
+__all__ = ["AnchorPreds", "AnchorHead", "AnchorRPNPreds", "AnchorProposalHead",
+           "anchor_classes_for", "NUM_DIR_BINS"]
 
 #: direction classifier bins (SECOND / OpenPCDet: 2, i.e. which half-turn).
 NUM_DIR_BINS = 2
@@ -169,3 +174,55 @@ class AnchorHead(nn.Module):
         boxes = boxes.view(b, -1, 7)
         scores = torch.sigmoid(preds.cls_logits.detach().float())
         return boxes, scores
+
+
+@dataclass
+class AnchorRPNPreds:
+    """:class:`AnchorProposalHead` predictions: the per-anchor outputs and their anchors."""
+
+    preds: AnchorPreds
+    anchors: AnchorSet
+
+
+class AnchorProposalHead(ProposalHead):
+    """Part-A²-anchor's proposal head: ``unet.encoded`` -> BEV map -> 2D RPN (B, 512, H8, W8)
+    -> :class:`AnchorHead` -> every anchor's box -> proposal layer.
+
+    The candidates are the N = B * H8 * W8 * A anchors, each with its best class's
+    probability and that class (labels 1..K).
+    """
+
+    def __init__(self, bev: BEVEncoder, rpn: RPNBackbone2D, anchor_head: AnchorHead,
+                 proposal_layer: ProposalLayer, loss_weights: LossWeights):
+        super().__init__()
+        self.bev = bev
+        self.rpn = rpn
+        self.anchor_head = anchor_head
+        self.proposal_layer = proposal_layer
+        self.loss_weights = loss_weights
+
+    def forward(self, unet: UNetOutput, points: PointOutputs, batch: Batch) -> AnchorRPNPreds:
+        spatial = self.rpn(self.bev(unet.encoded))  # (B, 512, H8, W8)
+        preds = self.anchor_head(spatial)
+        return AnchorRPNPreds(preds, self.anchor_head.anchors(spatial, batch.point_cloud_range))
+
+    def loss(self, preds: AnchorRPNPreds, points: PointOutputs, targets: PointTargets,
+             batch: Batch) -> Losses:
+        w = self.loss_weights
+        at = self.anchor_head.assign_targets(preds.anchors, batch.gt_boxes, batch.gt_labels)
+        l_cls, l_box, l_dir = self.anchor_head.loss(preds.preds, at, preds.anchors)
+        losses = Losses(rpn_cls=w.rpn_cls * l_cls, rpn_box=w.rpn_box * l_box)
+        if l_dir is not None:
+            losses.rpn_dir = w.rpn_box * w.rpn_dir * l_dir
+        return losses
+
+    @torch.no_grad()
+    def propose(self, preds: AnchorRPNPreds, points: PointOutputs, batch: Batch
+                ) -> tuple[Candidates, Proposals]:
+        boxes, probs = self.anchor_head.decode(preds.preds, preds.anchors)  # (B, N, 7), (B, N, K)
+        b, n = boxes.shape[:2]
+        scores, labels = probs.max(dim=-1)
+        boxes, scores, labels = boxes.reshape(-1, 7), scores.reshape(-1), labels.reshape(-1) + 1
+        cand = Candidates(boxes, scores, labels, torch.arange(b, device=boxes.device).repeat_interleave(n))
+        return cand, self.proposal_layer(cand.boxes, cand.scores, cand.labels, cand.batch_idx,
+                                         batch.batch_size)

@@ -25,12 +25,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from parta2.geometry.coders import BinCoder, take_bin
-from parta2.model.config import FreeHeadConfig
+from parta2.model.backbone import UNetOutput
+from parta2.model.config import FreeHeadConfig, LossWeights
 from parta2.model.losses import smooth_l1, weighted_sum
 from parta2.model.point_head import PointTargets, make_mlp
-from parta2.structures import PointOutputs
+from parta2.model.proposal_head import Candidates, ProposalHead
+from parta2.model.proposal_layer import ProposalLayer
+from parta2.structures import Batch, Losses, PointOutputs, Proposals
 
-__all__ = ["FreeHead", "mean_sizes_for"]
+__all__ = ["FreeHead", "FreeProposalHead", "mean_sizes_for"]
 
 
 def mean_sizes_for(cfg: FreeHeadConfig, class_names: list[str]) -> list[tuple[float, float, float]]:
@@ -90,3 +93,28 @@ class FreeHead(nn.Module):
         coords = points.coords.detach().float()
         boxes = self.coder.decode(coords, preds.detach().float(), self.mean_sizes[cls].to(coords.dtype))
         return boxes, scores, cls + 1
+
+
+class FreeProposalHead(ProposalHead):
+    """Part-A²-free's proposal head: ``points.features`` (P, C) -> :class:`FreeHead` -> one box
+    per point (the candidates, N = P, batch index = the point's frame) -> proposal layer."""
+
+    def __init__(self, free_head: FreeHead, proposal_layer: ProposalLayer, loss_weights: LossWeights):
+        super().__init__()
+        self.free_head = free_head
+        self.proposal_layer = proposal_layer
+        self.loss_weights = loss_weights
+
+    def forward(self, unet: UNetOutput, points: PointOutputs, batch: Batch) -> Tensor:
+        """(P, Cb) raw bin-coder outputs."""
+        return self.free_head(points.features)
+
+    def loss(self, preds: Tensor, points: PointOutputs, targets: PointTargets, batch: Batch) -> Losses:
+        return Losses(point_box=self.loss_weights.point_box * self.free_head.loss(preds, points, targets))
+
+    @torch.no_grad()
+    def propose(self, preds: Tensor, points: PointOutputs, batch: Batch
+                ) -> tuple[Candidates, Proposals]:
+        cand = Candidates(*self.free_head.decode(preds, points), points.batch_idx)
+        return cand, self.proposal_layer(cand.boxes, cand.scores, cand.labels, cand.batch_idx,
+                                         batch.batch_size)

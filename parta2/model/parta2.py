@@ -1,13 +1,14 @@
-"""The Part-A² detector: both variants behind one class, built by :func:`build_model`.
+"""The Part-A² detector, built from parts by :func:`parta2.model.builder.build_model`.
 
 Data flow (shape shorthand of ``parta2.structures``)::
 
     Batch ─ SparseUNet ─ point features (P, C) ─ PointHead ─ PointOutputs (seg, part)
       │          └ encoder x4 (stride 8)
-      │  anchor: BEVEncoder ─ RPNBackbone2D ─ AnchorHead ─ boxes/scores per anchor ─┐
-      │  free:   FreeHead(point features, seg scores) ─ one box per point ──────────┤
-      │                                                        ProposalLayer (no grad)
-      │                                                              Proposals (B, R)
+      │  proposal head (:class:`~parta2.model.proposal_head.ProposalHead`):
+      │    anchor: BEVEncoder ─ RPNBackbone2D ─ AnchorHead ─ boxes/scores per anchor ─┐
+      │    free:   FreeHead(point features, seg scores) ─ one box per point ──────────┤
+      │                                                          ProposalLayer (no grad)
+      │                                                                Proposals (B, R)
       └──────────────── roi_head(points, proposals, batch) ─ Losses | list[Detections]
 
 Stage-II plug-in (``self.roi_head``, an ``nn.Module`` or None). Its interface::
@@ -36,16 +37,13 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from parta2.model.anchor_head import AnchorHead
-from parta2.model.backbone import BEVEncoder, NormConfig, RPNBackbone2D, SparseUNet
+from parta2.model.backbone import SparseUNet
 from parta2.model.config import ModelConfig
-from parta2.model.free_head import FreeHead
 from parta2.model.point_head import PointHead, PointTargets
-from parta2.model.proposal_layer import ProposalLayer
-from parta2.model.roi_head import build_roi_head
+from parta2.model.proposal_head import Candidates, ProposalHead
 from parta2.structures import Batch, Detections, Losses, PointOutputs, Proposals
 
-__all__ = ["PartA2", "StageOneOutput", "build_model"]
+__all__ = ["PartA2", "StageOneOutput"]
 
 
 @dataclass
@@ -76,28 +74,32 @@ class StageOneOutput:
 class PartA2(nn.Module):
     """Part-A² net (paper §3); ``forward(batch)`` -> Losses (train) or list[Detections] (eval)."""
 
-    def __init__(self, cfg: ModelConfig, class_names: list[str], roi_head: nn.Module | None = None):
+    def __init__(self, cfg: ModelConfig, class_names: list[str], backbone: SparseUNet,
+                 point_head: PointHead, proposal_head: ProposalHead, roi_head: nn.Module | None = None):
+        """``cfg`` gives the point-head loss weights and the stage-I-only detection settings;
+        the proposal head's children become this module's (``bev``, ``rpn``, ``anchor_head``
+        or ``free_head``, ``proposal_layer``: the checkpoint layout of both variants)."""
         super().__init__()
         if not class_names:
             raise ValueError("class_names must not be empty")
         self.cfg = cfg
         self.class_names = list(class_names)
-        norm = NormConfig(eps=cfg.bn_eps, momentum=cfg.bn_momentum)
-        self.backbone = SparseUNet(cfg.backbone, norm)
-        c = self.backbone.out_channels
-        self.point_head = PointHead(c, len(class_names), cfg.point_head, cfg.use_part_supervision)
-        self.bev: BEVEncoder | None = None
-        self.rpn: RPNBackbone2D | None = None
-        self.anchor_head: AnchorHead | None = None
-        self.free_head: FreeHead | None = None
-        if cfg.variant == "anchor":
-            self.bev = BEVEncoder(cfg.backbone.encoder_channels[-1], cfg.backbone, norm)
-            self.rpn = RPNBackbone2D(self.bev.out_channels, cfg.rpn, norm)
-            self.anchor_head = AnchorHead(self.rpn.out_channels, self.class_names, cfg.anchor_head)
-        else:
-            self.free_head = FreeHead(c, self.class_names, cfg.free_head)
-        self.proposal_layer = ProposalLayer(cfg.proposal)
-        self.roi_head = None if cfg.stage_one_only else roi_head
+        self.backbone = backbone
+        self.point_head = point_head
+        if any(True for _ in proposal_head.parameters(recurse=False)) or \
+                any(True for _ in proposal_head.buffers(recurse=False)):
+            raise ValueError("a proposal head keeps its parameters and buffers in submodules")
+        for name, part in proposal_head.named_children():
+            if hasattr(self, name) or name == "roi_head":
+                raise ValueError(f"proposal head part {name!r} clashes with a PartA2 attribute")
+            self.add_module(name, part)
+        object.__setattr__(self, "proposal_head", proposal_head)  # unregistered; its parts are
+        self.roi_head = roi_head
+
+    def train(self, mode: bool = True) -> PartA2:
+        super().train(mode)
+        self.proposal_head.training = mode  # the unregistered head itself
+        return self
 
     # ------------------------------------------------------------------ stage I
 
@@ -119,43 +121,20 @@ class PartA2(nn.Module):
             losses.seg = cfg.loss.seg * l_seg
             losses.part = None if l_part is None else cfg.loss.part * l_part
 
-        if self.anchor_head is not None:
-            assert self.bev is not None and self.rpn is not None
-            spatial = self.rpn(self.bev(unet.encoded))  # (B, 512, H8, W8)
-            preds = self.anchor_head(spatial)
-            anchors = self.anchor_head.anchors(spatial, batch.point_cloud_range)
-            if self.training:
-                at = self.anchor_head.assign_targets(anchors, batch.gt_boxes, batch.gt_labels)
-                l_cls, l_box, l_dir = self.anchor_head.loss(preds, at, anchors)
-                losses.rpn_cls = cfg.loss.rpn_cls * l_cls
-                losses.rpn_box = cfg.loss.rpn_box * l_box
-                if l_dir is not None:
-                    losses.rpn_dir = cfg.loss.rpn_box * cfg.loss.rpn_dir * l_dir
-            if need_proposals:
-                boxes, probs = self.anchor_head.decode(preds, anchors)  # (B, N, 7), (B, N, K)
-                b, n = boxes.shape[:2]
-                scores, labels = probs.max(dim=-1)
-                boxes, scores, labels = boxes.reshape(-1, 7), scores.reshape(-1), labels.reshape(-1) + 1
-                cand_idx = torch.arange(b, device=boxes.device).repeat_interleave(n)
-        else:
-            assert self.free_head is not None
-            preds = self.free_head(points.features)
-            if self.training:
-                losses.point_box = cfg.loss.point_box * self.free_head.loss(preds, points, targets)
-            if need_proposals:
-                boxes, scores, labels = self.free_head.decode(preds, points)
-                cand_idx = batch_idx
-
+        preds = self.proposal_head(unet, points, batch)
+        if self.training:
+            for name, value in self.proposal_head.loss(preds, points, targets, batch).terms().items():
+                setattr(losses, name, value)
         proposals = None
         if need_proposals:
-            proposals = self.proposal_layer(boxes, scores, labels, cand_idx, batch.batch_size)
+            cand, proposals = self.proposal_head.propose(preds, points, batch)
         else:
-            boxes = batch.voxel_centers.new_zeros(0, 7)
-            scores = batch.voxel_centers.new_zeros(0)
-            labels = cand_idx = batch_idx.new_zeros(0)
-        return StageOneOutput(points=points, boxes=boxes, scores=scores, labels=labels,
-                              batch_idx=cand_idx, proposals=proposals, losses=losses,
-                              point_targets=targets)
+            none = batch_idx.new_zeros(0)
+            cand = Candidates(batch.voxel_centers.new_zeros(0, 7), batch.voxel_centers.new_zeros(0),
+                              none, none)
+        return StageOneOutput(points=points, boxes=cand.boxes, scores=cand.scores,
+                              labels=cand.labels, batch_idx=cand.batch_idx, proposals=proposals,
+                              losses=losses, point_targets=targets)
 
     # ------------------------------------------------------------------ full model
 
@@ -217,12 +196,3 @@ class PartA2(nn.Module):
 def _frame_id(batch: Batch, b: int) -> str:
     return batch.frame_ids[b] if b < len(batch.frame_ids) else ""
 
-
-def build_model(cfg: ModelConfig, class_names: list[str]) -> PartA2:
-    """The detector of ``cfg`` for ``class_names`` (label k = class_names[k-1]).
-
-    Stage II comes from ``parta2.model.roi_head.build_roi_head(cfg, class_names)``
-    unless ``cfg.stage_one_only``.
-    """
-    roi_head = None if cfg.stage_one_only else build_roi_head(cfg, class_names)
-    return PartA2(cfg, class_names, roi_head=roi_head)

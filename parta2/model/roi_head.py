@@ -28,8 +28,9 @@ points' canonical coordinates, the transform being affine. Empty voxels are zero
 not active.
 
 Fixed-size pooling (paper Table 2, tab:roiaware; PointRCNN-like): every RoI is pooled with a
-box of its class's mean size (anchor sizes / ``free_head.mean_sizes``) at its own
-centre and heading; targets and decoding still use the RoI itself.
+box of its class's mean size (``class_sizes``, given by the builder: the anchor sizes or
+``free_head.mean_sizes``) at its own centre and heading; targets and decoding still use
+the RoI itself.
 
 ``pool_extra_width`` (dx, dy, dz) enlarges the pooled box (the RoI, or its fixed-size
 version) by that many metres per side length, centre and heading kept: the grid then
@@ -369,19 +370,10 @@ def postprocess(boxes: Tensor, scores: Tensor, labels: Tensor, batch_idx: Tensor
     return dets
 
 
-def _class_sizes(cfg: ModelConfig, class_names: list[str]) -> list[tuple[float, float, float]]:
-    """Mean (l, w, h) per class: the anchor sizes (anchor variant) or the bin coder's priors."""
-    if cfg.variant == "anchor":
-        from parta2.model.anchor_head import anchor_classes_for
-
-        return [tuple(a.size) for a in anchor_classes_for(cfg.anchor_head, class_names)]
-    from parta2.model.free_head import mean_sizes_for
-
-    return mean_sizes_for(cfg.free_head, class_names)
-
-
-def build_roi_head(cfg: ModelConfig, class_names: list[str]) -> RoIHead:
-    """Stage II of ``cfg`` (called by :func:`parta2.model.parta2.build_model`)."""
+def build_roi_head(cfg: ModelConfig, class_names: list[str],
+                   class_sizes: list[tuple[float, float, float]]) -> RoIHead:
+    """Stage II of ``cfg``; ``class_sizes`` (K, 3) the mean (l, w, h) per class, from
+    :func:`parta2.model.builder.build_model` (the variant's anchor sizes or bin-coder priors)."""
     rh = cfg.roi_head
     c = cfg.point_feature_channels
     if rh.aggregation == "sparse_conv":
@@ -390,5 +382,4 @@ def build_roi_head(cfg: ModelConfig, class_names: list[str]) -> RoIHead:
         agg = FCAggregation(c, rh)
     else:
         raise ValueError(f"roi_head.aggregation must be 'sparse_conv' or 'fc', got {rh.aggregation!r}")
-    return RoIHead(rh, agg, class_names, _class_sizes(cfg, class_names), cfg.use_part_supervision,
-                   cfg.loss)
+    return RoIHead(rh, agg, class_names, class_sizes, cfg.use_part_supervision, cfg.loss)

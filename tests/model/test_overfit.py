@@ -16,6 +16,7 @@ import torch
 from model_testkit import CLASSES, make_batch, model_config, simulated_frame
 
 from parta2.geometry import iou_3d
+from parta2.model.builder import build_model
 from parta2.model.parta2 import PartA2
 
 MAX_ITERS = {"anchor": 80, "free": 60}
@@ -42,7 +43,7 @@ def test_stage_one_overfits_one_frame(variant):
     assert int((frame.gt_labels == 1).sum()) >= 3
     train_batch = make_batch([frame], training=True)
     eval_batch = make_batch([frame], training=False)
-    model = PartA2(model_config(variant), CLASSES)
+    model = build_model(model_config(variant), CLASSES)
     opt = torch.optim.Adam(model.parameters(), lr=LR)
     recall, history = 0.0, []
     for it in range(1, MAX_ITERS[variant] + 1):

@@ -11,8 +11,8 @@ from model_testkit import CLASSES, CONFIGS, TINY_RANGE, car, make_batch, person,
 
 from parta2.config import from_dict, load_yaml
 from parta2.geometry import iou_bev
+from parta2.model.builder import build_model
 from parta2.model.config import ModelConfig, RoIHeadConfig
-from parta2.model.parta2 import build_model
 from parta2.model.roi_coder import to_canonical
 from parta2.model.roi_head import FCAggregation, RoIHead, SparseAggregation, pool_rois, postprocess
 from parta2.ops import roi_point_pairs

@@ -35,8 +35,8 @@ from model_testkit import CLASSES, CONFIGS, data_config, simulated_frame
 from parta2.config import from_dict, load_yaml
 from parta2.data.pipeline import box_owner, collate
 from parta2.geometry import iou_3d, iou_3d_aligned
+from parta2.model.builder import build_model
 from parta2.model.config import ModelConfig
-from parta2.model.parta2 import build_model
 from parta2.model.roi_coder import decode_refinement
 from parta2.model.roi_losses import roi_losses
 from parta2.model.roi_sampler import RoITargets

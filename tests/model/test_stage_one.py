@@ -8,7 +8,7 @@ import pytest
 import torch
 from model_testkit import CLASSES, TINY_RANGE, car, make_batch, model_config, person, surface_frame
 
-from parta2.model.parta2 import PartA2
+from parta2.model.builder import build_model
 from parta2.structures import Detections, Losses
 
 TINY_BOXES = [car(5.0, 1.5, 0.3), person(9.0, -2.0, 1.0)]
@@ -27,7 +27,7 @@ STAGE_ONE_TERMS = {"anchor": {"seg", "part", "rpn_cls", "rpn_box", "rpn_dir"},
 @pytest.mark.parametrize("variant", ["anchor", "free"])
 def test_shapes_and_losses(variant):
     torch.manual_seed(0)
-    model = PartA2(model_config(variant), CLASSES)
+    model = build_model(model_config(variant), CLASSES)
     batch = tiny_batch(training=True)
     model.train()
     losses = model(batch)
@@ -66,7 +66,7 @@ def test_shapes_and_losses(variant):
 @pytest.mark.parametrize("variant", ["anchor", "free"])
 def test_frame_without_gt_gives_zero_box_loss_and_backprops(variant):
     torch.manual_seed(0)
-    model = PartA2(model_config(variant), CLASSES).train()
+    model = build_model(model_config(variant), CLASSES).train()
     batch = tiny_batch(training=True, boxes=[], labels=(), frames=1)
     assert int((batch.gt_labels > 0).sum()) == 0
     losses = model(batch)
@@ -81,7 +81,7 @@ def test_frame_without_gt_gives_zero_box_loss_and_backprops(variant):
 
 @pytest.mark.parametrize("variant", ["anchor", "free"])
 def test_nan_input_gives_no_detections(variant):
-    model = PartA2(model_config(variant), CLASSES).eval()
+    model = build_model(model_config(variant), CLASSES).eval()
     batch = tiny_batch(training=False, frames=1)
     batch = dataclasses.replace(batch, voxel_features=torch.full_like(batch.voxel_features, float("nan")))
     with torch.no_grad():
@@ -90,7 +90,7 @@ def test_nan_input_gives_no_detections(variant):
 
 
 def test_without_part_supervision_has_no_part_branch():
-    model = PartA2(model_config("anchor", use_part_supervision=False), CLASSES).train()
+    model = build_model(model_config("anchor", use_part_supervision=False), CLASSES).train()
     losses = model(tiny_batch(training=True, frames=1))
     assert losses.part is None and losses.seg is not None
     s1 = model.forward_stage_one(tiny_batch(training=True, frames=1))
@@ -99,7 +99,7 @@ def test_without_part_supervision_has_no_part_branch():
 
 def test_point_features_follow_the_input_voxel_order():
     torch.manual_seed(0)
-    model = PartA2(model_config("free"), CLASSES).eval()
+    model = build_model(model_config("free"), CLASSES).eval()
     batch = tiny_batch(training=False, frames=1)
     perm = torch.randperm(batch.voxel_coords.shape[0])
     shuffled = dataclasses.replace(batch, voxel_features=batch.voxel_features[perm],
@@ -112,7 +112,7 @@ def test_point_features_follow_the_input_voxel_order():
 
 
 def test_bev_height_mismatch_is_a_clear_error():
-    model = PartA2(model_config("anchor"), CLASSES).eval()
+    model = build_model(model_config("anchor"), CLASSES).eval()
     batch = tiny_batch(training=False, frames=1)
     keep = batch.voxel_coords[:, 1] < 20  # a 20-voxel z grid: BEV height 1, not 2
     batch = dataclasses.replace(batch, spatial_shape=(20, *batch.spatial_shape[1:]),
