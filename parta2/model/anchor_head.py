@@ -188,8 +188,9 @@ class AnchorProposalHead(ProposalHead):
     """Part-A²-anchor's proposal head: ``unet.encoded`` -> BEV map -> 2D RPN (B, 512, H8, W8)
     -> :class:`AnchorHead` -> every anchor's box -> proposal layer.
 
-    The candidates are the N = B * H8 * W8 * A anchors, each with its best class's
-    probability and that class (labels 1..K).
+    The candidates are the B * N anchors of the batch, each with its best class's
+    probability and that class (labels 1..K); the loss uses the anchor targets of the GT
+    boxes, not the point targets.
     """
 
     def __init__(self, bev: BEVEncoder, rpn: RPNBackbone2D, anchor_head: AnchorHead,

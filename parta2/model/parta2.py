@@ -72,13 +72,22 @@ class StageOneOutput:
 
 
 class PartA2(nn.Module):
-    """Part-A² net (paper §3); ``forward(batch)`` -> Losses (train) or list[Detections] (eval)."""
+    """Part-A² net (paper §3); ``forward(batch)`` -> Losses (train) or list[Detections] (eval).
+
+    Args:
+        cfg: gives the point-head loss weights (``loss.seg`` / ``loss.part``) and the
+            stage-I-only detection settings (``roi_head.score_threshold`` / ``max_detections``).
+        class_names: label k is ``class_names[k - 1]``.
+        backbone, point_head: the parts both variants share.
+        proposal_head: the box branch (:mod:`parta2.model.proposal_head`). Its children are
+            registered as this module's own — ``bev``, ``rpn``, ``anchor_head`` or
+            ``free_head``, then ``proposal_layer``: the checkpoint layout — and the head
+            itself is kept unregistered (:meth:`train` sets its mode).
+        roi_head: stage II, or None (stage I only).
+    """
 
     def __init__(self, cfg: ModelConfig, class_names: list[str], backbone: SparseUNet,
                  point_head: PointHead, proposal_head: ProposalHead, roi_head: nn.Module | None = None):
-        """``cfg`` gives the point-head loss weights and the stage-I-only detection settings;
-        the proposal head's children become this module's (``bev``, ``rpn``, ``anchor_head``
-        or ``free_head``, ``proposal_layer``: the checkpoint layout of both variants)."""
         super().__init__()
         if not class_names:
             raise ValueError("class_names must not be empty")
@@ -86,19 +95,18 @@ class PartA2(nn.Module):
         self.class_names = list(class_names)
         self.backbone = backbone
         self.point_head = point_head
-        if any(True for _ in proposal_head.parameters(recurse=False)) or \
-                any(True for _ in proposal_head.buffers(recurse=False)):
+        if [*proposal_head.parameters(recurse=False), *proposal_head.buffers(recurse=False)]:
             raise ValueError("a proposal head keeps its parameters and buffers in submodules")
         for name, part in proposal_head.named_children():
             if hasattr(self, name) or name == "roi_head":
                 raise ValueError(f"proposal head part {name!r} clashes with a PartA2 attribute")
             self.add_module(name, part)
-        object.__setattr__(self, "proposal_head", proposal_head)  # unregistered; its parts are
+        object.__setattr__(self, "proposal_head", proposal_head)
         self.roi_head = roi_head
 
     def train(self, mode: bool = True) -> PartA2:
         super().train(mode)
-        self.proposal_head.training = mode  # the unregistered head itself
+        self.proposal_head.training = mode
         return self
 
     # ------------------------------------------------------------------ stage I
