@@ -129,7 +129,9 @@ def build_database(
     Raises:
         DataFormatError: a malformed frame (named), unless ``skip_bad_frames``.
     """
-    from parta2.data.kitti.dataset import load_raw_frame, split_dir_and_ids
+    # here, not at the top: the parta2.data.kitti package imports KittiDataset, which imports
+    # this module
+    from parta2.data.kitti.frame import load_raw_frame, split_dir_and_ids
 
     root = Path(root)
     classes = list(classes) if classes else list(DEFAULT_CLASSES)

@@ -108,7 +108,7 @@ def _plain(data: Any) -> Any:
 
 
 def _train_frames(data_root: Path) -> int:
-    from parta2.data.kitti.dataset import split_dir_and_ids
+    from parta2.data.kitti.frame import split_dir_and_ids
 
     return len(split_dir_and_ids(data_root, "train")[1])
 
@@ -305,7 +305,7 @@ def _meta(data_root: Path, budget: int, base_config, overrides, cfg, n_train: in
           command: str) -> dict:
     import torch
 
-    from parta2.data.kitti.dataset import split_dir_and_ids
+    from parta2.data.kitti.frame import split_dir_and_ids
 
     try:
         n_val = len(split_dir_and_ids(data_root, "val")[1])

@@ -38,12 +38,12 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from parta2.data.kitti.frame import detections_to_kitti
 from parta2.errors import ConfigError
 from parta2.eval.recall import PartErrorAccumulator, RecallAccumulator
 from parta2.structures import Detections
 
 __all__ = [
-    "detections_to_kitti",
     "evaluate_model",
     "flatten_metrics",
     "metric_names",
@@ -52,40 +52,6 @@ __all__ = [
 ]
 
 _DIFFS = ("easy", "moderate", "hard")
-
-
-def detections_to_kitti(det: Detections, calib, image_size: tuple[int, int]) -> list:
-    """One frame's LiDAR detections -> ``KittiObject`` s in the rectified camera frame.
-
-    Args:
-        det: (K, 7) LiDAR boxes, scores, labels 1..K (``det.names``).
-        calib: the frame's ``Calibration``.
-        image_size: ``(height, width)`` for clipping the 2D boxes.
-    Returns:
-        K objects (truncated/occluded -1, as detections have none).
-    """
-    from parta2.data.kitti import KittiObject
-    from parta2.data.kitti.projection import project_lidar_boxes
-    from parta2.geometry import boxes_lidar_to_camera, limit_period
-
-    k = len(det)
-    if k == 0:
-        return []
-    boxes = det.boxes.detach().cpu().double()  # (K, 7) LiDAR
-    cam = boxes_lidar_to_camera(boxes, calib)  # (K, 7) x, y, z, l, h, w, ry
-    proj = project_lidar_boxes(boxes, calib, image_size)
-    # a box with nothing in front of the camera gets an empty 2D box (it matches nothing)
-    bbox = torch.as_tensor(np.where(proj.in_view[:, None], proj.clipped, 0.0))  # (K, 4)
-    alpha = limit_period(cam[:, 6] - torch.atan2(cam[:, 0], cam[:, 2]))  # KITTI's definition
-    scores = det.scores.detach().cpu().double().tolist()
-    names = det.label_names
-    cam, bbox, alpha = cam.numpy(), bbox.double().numpy(), alpha.tolist()
-    return [
-        KittiObject(type=names[i], truncated=-1.0, occluded=-1, alpha=alpha[i], bbox=bbox[i],
-                    dimensions=cam[i, [4, 5, 3]], location=cam[i, :3], rotation_y=float(cam[i, 6]),
-                    score=scores[i])
-        for i in range(k)
-    ]
 
 
 def metric_names(classes: list[str]) -> set[str]:

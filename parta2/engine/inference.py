@@ -163,8 +163,8 @@ def _output_names(inputs: list[Path]) -> list[str]:
 
 def detect_from_args(args) -> int:
     """``parta2 detect`` (see ``parta2.cli``)."""
+    from parta2.data.kitti.frame import detections_to_kitti
     from parta2.data.pointcloud_io import read_points
-    from parta2.engine.evaluate import detections_to_kitti
 
     inputs = [Path(p) for p in args.inputs]
     for p in inputs:

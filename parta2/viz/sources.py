@@ -28,8 +28,7 @@ import torch
 
 from parta2.errors import ConfigError, DataFormatError
 
-__all__ = ["VizFrame", "frame_ids", "viz_frames", "kitti_boxes_to_lidar", "gt_part_locations",
-           "DEFAULT_FRAMES"]
+__all__ = ["VizFrame", "frame_ids", "viz_frames", "gt_part_locations", "DEFAULT_FRAMES"]
 
 DEFAULT_FRAMES = 4  # frames drawn when --frames is not given (the first ones of the split)
 
@@ -69,7 +68,7 @@ class VizFrame:
 
 def frame_ids(root: Path, split: str, frames: str | None) -> list[str]:
     """The ids to draw: the comma list ``frames`` or the first few of ``split``."""
-    from parta2.data.kitti.dataset import split_dir_and_ids
+    from parta2.data.kitti.frame import split_dir_and_ids
 
     if frames:
         ids = [f.strip() for f in frames.split(",") if f.strip()]
@@ -80,17 +79,6 @@ def frame_ids(root: Path, split: str, frames: str | None) -> list[str]:
     if not ids:
         raise DataFormatError(f"{root}: split {split!r} is empty")
     return ids[:DEFAULT_FRAMES]
-
-
-def kitti_boxes_to_lidar(objects, calib) -> np.ndarray:
-    """KITTI label objects (camera frame) -> (M, 7) float64 LiDAR boxes."""
-    from parta2.geometry import boxes_camera_to_lidar
-
-    if not objects:
-        return np.zeros((0, 7))
-    cam = np.array([[*o.location, o.dimensions[2], o.dimensions[0], o.dimensions[1],
-                     o.rotation_y] for o in objects], dtype=np.float64)  # (M, 7) x y z l h w ry
-    return boxes_camera_to_lidar(torch.from_numpy(cam), calib).numpy()
 
 
 def gt_part_locations(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -132,6 +120,7 @@ def _read_frame(data_dir: Path, frame_id: str):
 def _read_results(det_dir: Path, frame_id: str, calib):
     """``(boxes (K, 7), scores (K,), names)`` from a KITTI result file (none if absent)."""
     from parta2.data.kitti import read_label
+    from parta2.data.kitti.frame import objects_to_lidar_boxes
 
     path = det_dir / f"{frame_id}.txt"
     if not path.is_file():
@@ -139,7 +128,7 @@ def _read_results(det_dir: Path, frame_id: str, calib):
         return np.zeros((0, 7)), np.zeros(0), []
     objects = [o for o in read_label(path, with_score=True) if o.type != "DontCare"]
     scores = np.array([np.nan if o.score is None else o.score for o in objects], np.float64)
-    return kitti_boxes_to_lidar(objects, calib), scores, [o.type for o in objects]
+    return objects_to_lidar_boxes(objects, calib), scores, [o.type for o in objects]
 
 
 def _cropped(points: np.ndarray, calib, size, point_cloud_range: Sequence[float]) -> np.ndarray:
@@ -164,7 +153,7 @@ def viz_frames(root: Path, split: str, ids: Sequence[str], checkpoint: str | Non
         DataFormatError: a frame's files are missing or malformed.
     """
     from parta2.data.config import DataConfig
-    from parta2.data.kitti.dataset import split_dir_and_ids
+    from parta2.data.kitti.frame import objects_to_lidar_boxes, split_dir_and_ids
 
     if checkpoint and det_dir:
         raise ConfigError("parta2 viz: give either --checkpoint or --det, not both")
@@ -187,7 +176,7 @@ def viz_frames(root: Path, split: str, ids: Sequence[str], checkpoint: str | Non
 
     for fid in ids:
         points, calib, size, objects = _read_frame(data_dir, fid)
-        gt = kitti_boxes_to_lidar(objects, calib)
+        gt = objects_to_lidar_boxes(objects, calib)
         vf = VizFrame(frame_id=fid, points=points, gt_boxes=gt, gt_names=[o.type for o in objects],
                       point_cloud_range=pcr)
         if detector is not None:

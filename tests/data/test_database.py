@@ -11,7 +11,7 @@ import torch
 
 from parta2.data.config import SamplerConfig
 from parta2.data.database import GTSampler, box_frame_to_lidar, build_database, database_paths
-from parta2.data.kitti.dataset import load_raw_frame
+from parta2.data.kitti.frame import load_raw_frame
 from parta2.errors import DataFormatError
 from parta2.geometry import iou_bev, points_in_boxes
 from parta2.structures import Frame

@@ -10,7 +10,8 @@ import torch
 
 from parta2.data.config import DataConfig, SamplerConfig
 from parta2.data.kitti import KittiDataset
-from parta2.data.kitti.dataset import kitti_difficulty, make_dataloader
+from parta2.data.kitti.dataset import make_dataloader
+from parta2.data.kitti.frame import kitti_difficulty
 from parta2.data.pipeline import box_owner
 from parta2.errors import DataFormatError
 from parta2.geometry import iou_bev, points_in_boxes

@@ -22,8 +22,9 @@ import torch
 from torch import nn
 
 from parta2.data.kitti import Calibration, KittiDataset, read_label
+from parta2.data.kitti.frame import detections_to_kitti
 from parta2.engine.config import load_config
-from parta2.engine.evaluate import detections_to_kitti, evaluate_model
+from parta2.engine.evaluate import evaluate_model
 from parta2.eval.kitti import evaluate, evaluate_folders
 from parta2.geometry import boxes_camera_to_lidar, points_in_boxes
 from parta2.geometry.coders import part_location_targets

@@ -1,4 +1,5 @@
-"""KITTI format: readers/writers (``io``), calibration (``calibration``), dataset.
+"""KITTI format: readers/writers (``io``), calibration (``calibration``), the file boundary
+(``frame``: a frame's files -> Frame, label objects <-> LiDAR boxes), dataset.
 
 Public names are re-exported here, one import line per module.
 """

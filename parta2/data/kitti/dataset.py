@@ -1,11 +1,12 @@
 """KITTI-layout dataset -> :class:`~parta2.structures.Frame` s, and its DataLoader.
 
-A sample (``KittiDataset[i]``):
+A sample (``KittiDataset[i]``), steps 1-3 in ``parta2.data.kitti.frame.load_raw_frame``
+(the file boundary):
 
 1. read ``velodyne``, ``calib``, ``label_2`` (absent for ``testing``), the
    image size (``image_2`` PNG header, else 1242 x 375);
 2. convert the target-class labels camera -> LiDAR **once**
-   (``parta2.geometry.boxes_camera_to_lidar``); classes not in ``classes``
+   (``objects_to_lidar_boxes``); classes not in ``classes``
    (Van, Truck, Person_sitting, Tram, Misc) are dropped from the targets as
    OpenPCDet does (their points stay, as background; in GT sampling their boxes
    are obstacles nothing is pasted onto); DontCare is dropped too. The full
@@ -41,9 +42,8 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from parta2.data.augment import augment_frame
 from parta2.data.config import DataConfig
 from parta2.data.database import GTSampler
-from parta2.data.kitti.calibration import read_calib
-from parta2.data.kitti.io import image_size, read_label, read_split, read_velodyne
-from parta2.data.pipeline import box_owner, collate, crop_frame, fov_mask, range_mask
+from parta2.data.kitti.frame import load_raw_frame, split_dir_and_ids
+from parta2.data.pipeline import box_owner, collate, crop_frame
 from parta2.errors import DataFormatError
 from parta2.structures import Batch, Frame
 
@@ -52,118 +52,7 @@ __all__ = [
     "FrameCollator",
     "EpochShuffleSampler",
     "make_dataloader",
-    "load_raw_frame",
-    "split_dir_and_ids",
-    "kitti_difficulty",
 ]
-
-# KITTI difficulty (shared/specs/kitti-eval.md §2; the devkit ignores height <= MIN_HEIGHT)
-MIN_HEIGHT = (40.0, 25.0, 25.0)
-MAX_OCCLUSION = (0, 1, 2)
-MAX_TRUNCATION = (0.15, 0.30, 0.50)
-
-
-def kitti_difficulty(
-    height_px: np.ndarray, occluded: np.ndarray, truncated: np.ndarray
-) -> np.ndarray:
-    """(M,) int64: the easiest KITTI level 0/1/2 a box qualifies for, -1 for none."""
-    diff = np.full(len(height_px), -1, dtype=np.int64)
-    for level in (2, 1, 0):  # 3 levels, hardest first so the easiest wins
-        ok = ((height_px > MIN_HEIGHT[level]) & (occluded <= MAX_OCCLUSION[level])
-              & (truncated <= MAX_TRUNCATION[level]))
-        diff[ok] = level
-    return diff
-
-
-def split_dir_and_ids(root: Path, split: str) -> tuple[Path, list[str]]:
-    """``(data_dir, ids)``: ``ROOT/testing`` for split ``test`` else ``ROOT/training``,
-    and the ids of ``ImageSets/{split}.txt``."""
-    root = Path(root)
-    split_file = root / "ImageSets" / f"{split}.txt"
-    if not split_file.is_file():
-        raise DataFormatError(
-            f"{split_file}: split file not found (is {root} a KITTI-layout root?)"
-        )
-    data_dir = root / ("testing" if split == "test" else "training")
-    return data_dir, read_split(split_file)
-
-
-def _boxes_to_lidar(objects, calib) -> np.ndarray:
-    """KittiObjects -> (M, 7) float32 LiDAR boxes."""
-    from parta2.geometry import boxes_camera_to_lidar
-
-    if not objects:
-        return np.zeros((0, 7), np.float32)
-    cam = np.array([[*o.location, o.dimensions[2], o.dimensions[0], o.dimensions[1],
-                     o.rotation_y] for o in objects], dtype=np.float64)  # x y z l h w ry
-    return boxes_camera_to_lidar(torch.from_numpy(cam), calib).numpy().astype(np.float32)
-
-
-def load_raw_frame(
-    data_dir: Path, frame_id: str, classes: Sequence[str], fov_crop: bool = True,
-    point_cloud_range: Sequence[float] | None = None,
-) -> tuple[Frame, np.ndarray]:
-    """Read one frame (steps 1-3 of the module doc).
-
-    Args:
-        data_dir: ``ROOT/training`` or ``ROOT/testing``.
-        classes: target classes (label k = ``classes[k-1]``).
-        fov_crop: drop points outside the camera FOV.
-        point_cloud_range: if given, a frame with no point inside it is an error.
-    Returns:
-        ``(frame, obstacles)``: the Frame (``num_points_in_gt`` -1) and the (K, 7)
-        LiDAR boxes of the non-target, non-DontCare labelled objects.
-    Raises:
-        DataFormatError: naming the frame.
-    """
-    data_dir = Path(data_dir)
-    where = f"frame {frame_id} ({data_dir})"
-    try:
-        points = read_velodyne(data_dir / "velodyne" / f"{frame_id}.bin")
-        calib = read_calib(data_dir / "calib" / f"{frame_id}.txt")
-        size = image_size(data_dir, frame_id)
-        label_path = data_dir / "label_2" / f"{frame_id}.txt"
-        annos = read_label(label_path) if label_path.parent.is_dir() else None
-    except DataFormatError as exc:
-        raise DataFormatError(f"{where}: {exc}") from exc
-    except FileNotFoundError as exc:
-        raise DataFormatError(f"{where}: missing file {exc.filename}") from exc
-    objects = [o for o in (annos or []) if o.type != "DontCare"]
-    bad = [o for o in objects if not (np.isfinite(o.dimensions).all() and (o.dimensions > 0).all())]
-    if bad:
-        raise DataFormatError(
-            f"{where}: {len(bad)} labelled box(es) of zero/negative size, "
-            f"e.g. {bad[0].type} with h w l = {bad[0].dimensions.tolist()}"
-        )
-    targets = [o for o in objects if o.type in classes]
-    others = [o for o in objects if o.type not in classes]
-    if fov_crop:
-        points = points[fov_mask(points, calib, size)]
-    if point_cloud_range is not None and not range_mask(points, point_cloud_range).any():
-        raise DataFormatError(
-            f"{where}: no point inside point_cloud_range {list(point_cloud_range)}"
-            + (" after the camera-FOV crop" if fov_crop else "")
-        )
-    m = len(targets)
-    frame = Frame(
-        frame_id=frame_id,
-        points=points,
-        gt_boxes=_boxes_to_lidar(targets, calib),
-        gt_names=np.array([o.type for o in targets], dtype="<U32").reshape(m),
-        gt_labels=np.array([list(classes).index(o.type) + 1 for o in targets], np.int64).reshape(m),
-        difficulty=kitti_difficulty(
-            np.array([o.height_px for o in targets], np.float64).reshape(m),
-            np.array([o.occluded for o in targets], np.int64).reshape(m),
-            np.array([o.truncated for o in targets], np.float64).reshape(m),
-        ),
-        occlusion=np.array([o.occluded for o in targets], np.int64).reshape(m),
-        truncation=np.array([o.truncated for o in targets], np.float32).reshape(m),
-        num_points_in_gt=np.full(m, -1, np.int64),
-        calib=calib,
-        image_size=size,
-        annos=annos,
-    )
-    return frame, _boxes_to_lidar(others, calib)
 
 
 class KittiDataset(Dataset):

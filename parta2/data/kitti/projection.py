@@ -6,7 +6,7 @@ its 12 edges cross that plane instead of the corners behind it: a corner behind 
 camera projects to the wrong side of the image, and the plain corner extent of such a
 box is the whole image. Then clipped to ``[0, W-1] x [0, H-1]``. The synthetic labels
 (``parta2.data.synthetic.labels``) and the KITTI result files
-(``parta2.engine.evaluate.detections_to_kitti``) both use it, so a perfect detection
+(``parta2.data.kitti.frame.detections_to_kitti``) both use it, so a perfect detection
 has its label's 2D box.
 """
 

@@ -19,7 +19,7 @@ Definitions (documented here once; the tests check them):
   is below ``OCC_PARTLY`` (10 %), 1 below ``OCC_LARGELY`` (50 %), else 2. An
   object no ray reaches gets 2.
 - **alpha** = ``rotation_y - atan2(x, z)`` of the label's location, wrapped to
-  [-pi, pi).
+  [-pi, pi) (``parta2.data.kitti.frame``, the file boundary the result files use too).
 - **Which objects get labels**: every target-class object (Car, Van, Truck,
   Pedestrian, Cyclist) in view whose location is at most ``LABEL_MAX_DEPTH``
   (70 m) in front of the camera and that at least ``min_visible_rays``
@@ -42,11 +42,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
-from parta2.data.kitti import Calibration, KittiObject
+from parta2.data.kitti.calibration import Calibration
+from parta2.data.kitti.frame import kitti_difficulty, lidar_boxes_to_label_fields
+from parta2.data.kitti.io import KittiObject
 from parta2.data.kitti.projection import project_lidar_boxes
-from parta2.geometry import boxes_lidar_to_camera
 
 from .calib import IMAGE_SIZE
 from .lidar import Scan
@@ -56,8 +56,6 @@ from .scene import Scene
 OCC_PARTLY, OCC_LARGELY = 0.10, 0.50  # occluded-fraction bounds of levels 0 / 1
 LABEL_MAX_DEPTH = 70.0  # m; farther targets in view become DontCare
 DECIMALS_2D, DECIMALS_3D = 2, 4
-# KITTI difficulty (spec §2): min 2D height (px, strictly greater), max occlusion, max truncation.
-DIFFICULTY = ((40.0, 0, 0.15), (25.0, 1, 0.30), (25.0, 2, 0.50))
 
 
 @dataclass
@@ -101,10 +99,8 @@ def project_boxes(boxes: np.ndarray, calib: Calibration, image_size=IMAGE_SIZE):
 
 def difficulty(obj: KittiObject) -> int:
     """KITTI difficulty of a GT label: 0 easy, 1 moderate, 2 hard, -1 none (spec §2)."""
-    for level, (min_h, max_occ, max_trunc) in enumerate(DIFFICULTY):
-        if obj.height_px > min_h and obj.occluded <= max_occ and obj.truncated <= max_trunc:
-            return level
-    return -1
+    return int(kitti_difficulty(np.array([obj.height_px]), np.array([obj.occluded]),
+                                np.array([obj.truncated]))[0])
 
 
 @dataclass
@@ -127,10 +123,8 @@ def make_labels(scene: Scene, scan: Scan, prims: PrimitiveSet, calib: Calibratio
     boxes = np.array([scene.objects[i].box for i in owners]).reshape(-1, 7)
     vis = visibility(scan, prims, owners, num_rays)
     _, bbox, trunc, in_view = project_boxes(boxes, calib, image_size)
-    cam = boxes_lidar_to_camera(torch.as_tensor(boxes, dtype=torch.float64), calib).numpy()
-    loc, ry = cam[:, 0:3], cam[:, 6]
-    alpha = ry - np.arctan2(loc[:, 0], loc[:, 2])
-    alpha = alpha - 2 * np.pi * np.floor(alpha / (2 * np.pi) + 0.5)
+    fields = lidar_boxes_to_label_fields(boxes, calib)
+    loc = fields.location
     seen = vis.visible >= max(min_visible_rays, 0)
     labelled = in_view & (loc[:, 2] <= LABEL_MAX_DEPTH) & seen
     dontcare = in_view & (loc[:, 2] > LABEL_MAX_DEPTH) & (vis.visible > 0)
@@ -140,8 +134,8 @@ def make_labels(scene: Scene, scan: Scan, prims: PrimitiveSet, calib: Calibratio
     for k in np.nonzero(labelled)[0]:
         objects.append(KittiObject(
             type=scene.objects[owners[k]].name, truncated=r2(trunc[k]), occluded=int(vis.level[k]),
-            alpha=r4(alpha[k]), bbox=r2(bbox[k]), dimensions=r4(cam[k, [4, 5, 3]]),
-            location=r4(loc[k]), rotation_y=r4(ry[k])))
+            alpha=r4(fields.alpha[k]), bbox=r2(bbox[k]), dimensions=r4(fields.dimensions[k]),
+            location=r4(loc[k]), rotation_y=r4(fields.rotation_y[k])))
     for k in np.nonzero(dontcare)[0]:
         objects.append(KittiObject(type="DontCare", truncated=-1.0, occluded=-1, bbox=r2(bbox[k])))
     return FrameLabels(objects, boxes[labelled], owners[labelled], vis.points[labelled],

@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import objects as ob
+import parta2.data.synthetic.objects as ob
+
 from .ground import GroundModel
 from .scene import Scene
 
