@@ -14,8 +14,8 @@ import json
 from pathlib import Path
 
 from parta2.data.kitti import DEFAULT_IMAGE_SIZE, read_calib, write_label
+from parta2.data.kitti.frame import detections_to_kitti
 from parta2.data.pointcloud_io import read_points
-from parta2.engine.evaluate import detections_to_kitti
 from parta2.engine.inference import Detector, detections_to_json
 
 
