@@ -32,8 +32,9 @@ import numpy as np
 import torch
 
 from parta2.data.config import DEFAULT_CLASSES, SamplerConfig
-from parta2.data.pipeline import bev_candidates, box_owner
+from parta2.data.pipeline import box_owner
 from parta2.errors import DataFormatError
+from parta2.geometry import box_frame_to_points, points_in_boxes_pairs, points_to_box_frame
 from parta2.structures import Frame
 
 __all__ = ["build_database", "database_paths", "GTSampler", "box_frame_to_lidar"]
@@ -53,19 +54,10 @@ def database_paths(db_dir: str | Path, split: str = "train") -> tuple[Path, Path
     return db_dir / f"{split}_points.bin", db_dir / f"{split}_index.json"
 
 
-def _rotate_xy(xyz: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotate (N, 3) by per-row (N,) angles CCW about +z."""
-    c, s = np.cos(angle), np.sin(angle)
-    out = xyz.copy()
-    out[:, 0] = c * xyz[:, 0] - s * xyz[:, 1]
-    out[:, 1] = s * xyz[:, 0] + c * xyz[:, 1]
-    return out
-
-
 def lidar_to_box_frame(points: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """(N, 4) LiDAR points -> box frame ``R(-heading)(p - centre)`` (intensity kept)."""
+    """(N, 4) LiDAR points -> box frame ``R(-heading)(p - centre)`` (intensity kept), in float64."""
     out = points.astype(np.float64, copy=True)
-    out[:, :3] = _rotate_xy(out[:, :3] - box[:3], np.full(len(out), -float(box[6])))
+    out[:, :3] = points_to_box_frame(out, np.asarray(box, dtype=np.float64))
     return out.astype(np.float32)
 
 
@@ -80,9 +72,8 @@ def box_frame_to_lidar(
     Returns:
         (N, 4) float32 LiDAR points.
     """
-    b = boxes[box_of_point].astype(np.float64)  # (N, 7)
     out = local.astype(np.float64, copy=True)
-    out[:, :3] = _rotate_xy(out[:, :3], b[:, 6]) + b[:, :3]
+    out[:, :3] = box_frame_to_points(out, boxes.astype(np.float64), box_of_point)
     return out.astype(np.float32)
 
 
@@ -92,16 +83,12 @@ def box_frame_to_lidar(
 def _pairs(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(point index, box index) of every point inside every box, sorted by box then point.
 
-    Only the BEV-grid candidates (``bev_candidates``) go to the exact test, in the same
-    float32 as ``box_owner``.
+    The same float32 membership as ``box_owner``.
     """
-    from parta2.geometry import points_in_boxes_pairs
-
-    cand = bev_candidates(points, boxes)
     pt_idx, box_idx = points_in_boxes_pairs(
-        torch.from_numpy(np.ascontiguousarray(points[cand, :3], dtype=np.float32)),
+        torch.from_numpy(np.ascontiguousarray(points[:, :3], dtype=np.float32)),
         torch.from_numpy(np.asarray(boxes, dtype=np.float32)))
-    pt_idx, box_idx = cand[pt_idx.numpy()], box_idx.numpy()
+    pt_idx, box_idx = pt_idx.numpy(), box_idx.numpy()
     order = np.lexsort((pt_idx, box_idx))
     return pt_idx[order], box_idx[order]
 

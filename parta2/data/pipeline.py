@@ -26,12 +26,12 @@ import numpy as np
 import torch
 
 from parta2.data.config import DataConfig
+from parta2.geometry import points_in_boxes
 from parta2.ops.voxelize import VoxelizeResult, voxel_centers, voxelize
 from parta2.structures import Batch, Frame
 
 __all__ = [
     "box_owner",
-    "bev_candidates",
     "fov_mask",
     "range_mask",
     "boxes_in_range_mask",
@@ -41,67 +41,18 @@ __all__ = [
 ]
 
 
-BEV_CELL_M = 1.0
-"""Cell size (m) of the BEV occupancy grid of :func:`bev_candidates`."""
-_AABB_MARGIN_M = 0.01
-"""Slack (m) on each box's BEV bounding box, far above geometry's 1e-5 m face tolerance."""
-
-
 def box_owner(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """``parta2.geometry.points_in_boxes`` for numpy frames, pre-filtered on a BEV grid
-    (:func:`bev_candidates`). Same result as ``points_in_boxes(points, boxes)``, an order
-    of magnitude faster on full frames.
+    """``parta2.geometry.points_in_boxes`` for numpy frames (float32 coordinates).
 
     Args:
         points: (N, 3+C) LiDAR points; boxes: (M, 7) LiDAR boxes.
     Returns:
         (N,) int64 index of the first box containing each point, -1 for none.
     """
-    from parta2.geometry import points_in_boxes
-
-    owner = np.full(len(points), -1, dtype=np.int64)
-    cand = bev_candidates(points, boxes)
-    if len(cand):
-        sub = torch.from_numpy(np.ascontiguousarray(points[cand, :3], dtype=np.float32))
-        owner[cand] = points_in_boxes(sub, torch.from_numpy(np.asarray(boxes, np.float32))).numpy()
-    return owner
-
-
-def bev_candidates(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """Indices (ascending) of the points that may lie in one of ``boxes``: a superset.
-
-    The boxes' axis-aligned BEV bounds are rasterised into a coarse occupancy grid
-    (a 2D difference array, cumulative sums); the points in an occupied cell — a few
-    percent of a LiDAR frame — are the candidates for an exact points-in-boxes test.
-
-    Args:
-        points: (N, 3+C) LiDAR points; boxes: (M, 7) LiDAR boxes.
-    Returns:
-        (C,) int64 point indices.
-    """
     if len(points) == 0 or len(boxes) == 0:
-        return np.zeros(0, dtype=np.int64)
-    b = np.asarray(boxes, dtype=np.float64)
-    c, s = np.abs(np.cos(b[:, 6])), np.abs(np.sin(b[:, 6]))
-    ex = 0.5 * (c * b[:, 3] + s * b[:, 4]) + _AABB_MARGIN_M  # (M,) AABB half extents
-    ey = 0.5 * (s * b[:, 3] + c * b[:, 4]) + _AABB_MARGIN_M
-    x0, y0 = float((b[:, 0] - ex).min()), float((b[:, 1] - ey).min())
-    ix0 = np.floor((b[:, 0] - ex - x0) / BEV_CELL_M).astype(np.int64)
-    ix1 = np.floor((b[:, 0] + ex - x0) / BEV_CELL_M).astype(np.int64)
-    iy0 = np.floor((b[:, 1] - ey - y0) / BEV_CELL_M).astype(np.int64)
-    iy1 = np.floor((b[:, 1] + ey - y0) / BEV_CELL_M).astype(np.int64)
-    nx, ny = int(ix1.max()) + 2, int(iy1.max()) + 2
-    diff = np.zeros((nx, ny), dtype=np.int64)  # 2D difference array of the AABB cells
-    np.add.at(diff, (ix0, iy0), 1)
-    np.add.at(diff, (ix1 + 1, iy0), -1)
-    np.add.at(diff, (ix0, iy1 + 1), -1)
-    np.add.at(diff, (ix1 + 1, iy1 + 1), 1)
-    occupied = diff.cumsum(0).cumsum(1) > 0  # (nx, ny)
-    px = np.floor((np.asarray(points[:, 0], np.float64) - x0) / BEV_CELL_M)
-    py = np.floor((np.asarray(points[:, 1], np.float64) - y0) / BEV_CELL_M)
-    ok = (px >= 0) & (px < nx) & (py >= 0) & (py < ny)
-    cand = np.flatnonzero(ok)
-    return cand[occupied[px[cand].astype(np.int64), py[cand].astype(np.int64)]]
+        return np.full(len(points), -1, dtype=np.int64)
+    xyz = torch.from_numpy(np.ascontiguousarray(points[:, :3], dtype=np.float32))
+    return points_in_boxes(xyz, torch.from_numpy(np.asarray(boxes, np.float32))).numpy()
 
 
 def fov_mask(points: np.ndarray, calib, image_size: tuple[int, int]) -> np.ndarray:

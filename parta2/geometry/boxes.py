@@ -1,4 +1,4 @@
-"""Box basics: angle wrapping, rotations, corners, KITTI camera <-> LiDAR boxes.
+"""Box basics: angle wrapping, rotations, the box frame, corners, KITTI camera <-> LiDAR boxes.
 
 The LiDAR box convention (DESIGN.md §2, drawn in ``parta2.structures``) is a
 (N, 7) float tensor ``x, y, z, dx, dy, dz, heading``: (x, y, z) the geometric
@@ -8,21 +8,25 @@ the height, heading the yaw about +z, counter-clockwise from +x, in radians.
 Shape shorthand: N boxes (or points), B batch, C extra point channels.
 
 Every function takes and returns torch tensors; device and dtype follow the
-inputs. The ``check_*`` helpers raise ``ValueError`` naming the function and
+inputs. :func:`points_to_box_frame` and :func:`box_frame_to_points` also take
+numpy arrays (and then return them). The ``check_*`` helpers raise ``ValueError`` naming the function and
 the argument, e.g. ``iou_3d: argument 'a' must be (N,7), got (3,6)``.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, TypeVar
 
+import numpy as np
 import torch
 from torch import Tensor
 
 __all__ = [
     "limit_period",
     "rotate_points_z",
+    "points_to_box_frame",
+    "box_frame_to_points",
     "boxes_to_corners",
     "boxes_to_bev_corners",
     "boxes_camera_to_lidar",
@@ -124,6 +128,74 @@ def rotate_points_z(points: Tensor, angle: Tensor | float) -> Tensor:
     return out
 
 
+# --------------------------------------------------------------------------- box frame
+
+# The box frame of a LiDAR box: origin at its centre, x' along the heading (dx),
+# y' along dy (to the left), z' = +z. Written once here, in one operation order
+# (the order every caller's results were made with: changing it, e.g. to a
+# matmul, changes their last bits):
+#
+#     d = p - centre;  x' = d_x cos h + d_y sin h;  y' = d_y cos h - d_x sin h;  z' = d_z
+#     p = (x' cos h - y' sin h + c_x,  x' sin h + y' cos h + c_y,  z' + c_z)
+#
+# numpy in -> numpy arithmetic, torch in -> torch arithmetic, in the inputs' dtype.
+
+Array = TypeVar("Array", Tensor, np.ndarray)
+
+
+def points_to_box_frame(points: Array, boxes: Array, box_index: Array | None = None) -> Array:
+    """Points into their boxes' frames, ``R(-heading) (p - centre)``.
+
+    Args:
+        points: (..., 3+C) LiDAR points (x, y, z used); a torch tensor or a numpy array.
+        boxes: (..., 7) LiDAR boxes broadcasting against ``points``' leading dims
+            (row-aligned, or e.g. (R, 1, 1, 1, 7) against (R, X, Y, Z, 3)); or, with
+            ``box_index``, (M, 7) boxes of which point i takes ``boxes[box_index[i]]``.
+        box_index: optional (P,) int64 box of each of the (P, 3+C) points (the trig is
+            then evaluated once per box).
+
+    Returns:
+        (..., 3) box-frame coordinates ``(x', y', z')`` (x' along the heading), same
+        library, dtype and device as the inputs. Unchecked: no validation, and
+        differentiable (torch) in points and boxes.
+    """
+    c, s, cx, cy, cz = _box_params(boxes, box_index)
+    dx, dy = points[..., 0] - cx, points[..., 1] - cy
+    return _stack([dx * c + dy * s, dy * c - dx * s, points[..., 2] - cz])
+
+
+def box_frame_to_points(local: Array, boxes: Array, box_index: Array | None = None) -> Array:
+    """Inverse of :func:`points_to_box_frame`: box-frame points -> LiDAR, ``R(heading) p' + centre``.
+
+    Args:
+        local: (..., 3) box-frame coordinates; boxes, box_index: as in :func:`points_to_box_frame`.
+
+    Returns:
+        (..., 3) LiDAR points, same library, dtype and device as the inputs.
+    """
+    c, s, cx, cy, cz = _box_params(boxes, box_index)
+    lx, ly = local[..., 0], local[..., 1]
+    return _stack([lx * c - ly * s + cx, lx * s + ly * c + cy, local[..., 2] + cz])
+
+
+def _box_params(boxes: Array, box_index: Array | None) -> tuple[Array, ...]:
+    """``(cos heading, sin heading, x, y, z)`` of each box, gathered by ``box_index`` if given."""
+    heading, x, y, z = boxes[..., 6], boxes[..., 0], boxes[..., 1], boxes[..., 2]
+    if isinstance(boxes, np.ndarray):
+        params = (np.cos(heading), np.sin(heading), x, y, z)
+        return params if box_index is None else tuple(p[box_index] for p in params)
+    params = (torch.cos(heading), torch.sin(heading), x, y, z)
+    if box_index is None:
+        return params
+    return tuple(torch.stack(params).index_select(1, box_index))  # one gather of (5, M) -> (5, P)
+
+
+def _stack(cols: list[Array]) -> Array:
+    if isinstance(cols[0], np.ndarray):
+        return np.stack(cols, axis=-1)
+    return torch.stack(cols, dim=-1)
+
+
 # --------------------------------------------------------------------------- corners
 
 # Unit corner template (multiplied by (dx, dy, dz) / 2), OpenPCDet's order:
@@ -157,11 +229,7 @@ def boxes_to_corners(boxes: Tensor) -> Tensor:
     check_boxes(boxes, "boxes_to_corners", "boxes")
     tmpl = torch.tensor(_CORNER_TEMPLATE, dtype=boxes.dtype, device=boxes.device) * 0.5  # (8, 3)
     local = boxes[:, None, 3:6] * tmpl[None]  # (N, 8, 3)
-    c, s = torch.cos(boxes[:, 6:7]), torch.sin(boxes[:, 6:7])  # (N, 1)
-    x = local[..., 0] * c - local[..., 1] * s + boxes[:, 0:1]
-    y = local[..., 0] * s + local[..., 1] * c + boxes[:, 1:2]
-    z = local[..., 2] + boxes[:, 2:3]
-    return torch.stack([x, y, z], dim=-1)
+    return box_frame_to_points(local, boxes[:, None])  # (N, 8, 3)
 
 
 def boxes_to_bev_corners(boxes: Tensor) -> Tensor:
@@ -172,11 +240,8 @@ def boxes_to_bev_corners(boxes: Tensor) -> Tensor:
     """
     check_boxes(boxes, "boxes_to_bev_corners", "boxes")
     tmpl = torch.tensor(_BEV_CCW_TEMPLATE, dtype=boxes.dtype, device=boxes.device) * 0.5  # (4, 2)
-    local = boxes[:, None, 3:5] * tmpl[None]  # (N, 4, 2)
-    c, s = torch.cos(boxes[:, 6:7]), torch.sin(boxes[:, 6:7])
-    x = local[..., 0] * c - local[..., 1] * s + boxes[:, 0:1]
-    y = local[..., 0] * s + local[..., 1] * c + boxes[:, 1:2]
-    return torch.stack([x, y], dim=-1)
+    local = torch.nn.functional.pad(boxes[:, None, 3:5] * tmpl[None], (0, 1))  # (N, 4, 3), z' = 0
+    return box_frame_to_points(local, boxes[:, None])[..., :2]  # (N, 4, 2)
 
 
 # --------------------------------------------------------------------------- KITTI camera <-> LiDAR

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from parta2.geometry.boxes import check_points, limit_period
+from parta2.geometry.boxes import check_points, limit_period, points_to_box_frame
 
 __all__ = [
     "ResidualCoder",
@@ -383,8 +383,6 @@ def part_location_targets(points: Tensor, boxes: Tensor, clamp: bool = False) ->
     fn = "part_location_targets"
     check_points(points, fn, "points")
     _check_rows(boxes, points.shape[0], 7, fn, "boxes")
-    d = points[:, 0:3] - boxes[:, 0:3]
-    c, s = torch.cos(boxes[:, 6]), torch.sin(boxes[:, 6])
-    local = torch.stack([d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c, d[:, 2]], dim=1)
+    local = points_to_box_frame(points, boxes)  # (N, 3)
     out = local / boxes[:, 3:6].clamp_min(_MIN_SIZE) + 0.5
     return out.clamp(0, 1) if clamp else out

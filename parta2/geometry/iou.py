@@ -31,7 +31,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from parta2.geometry.boxes import check_boxes, limit_period
+from parta2.geometry.boxes import check_boxes, limit_period, points_to_box_frame
 
 __all__ = [
     "intersection_bev",
@@ -129,10 +129,8 @@ _CCW = ((1.0, -1.0), (1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0))  # BEV corner signs,
 
 def _corners_in_frame(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     """BEV corners of ``b`` (CCW) in the frame of ``a``; (P, 7) float64 each -> 2 x (P, 4)."""
-    ca, sa = torch.cos(a[:, 6]), torch.sin(a[:, 6])
-    wx, wy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
-    cx = ca * wx + sa * wy  # b's centre in a's frame
-    cy = -sa * wx + ca * wy
+    centre = points_to_box_frame(b[:, 0:3], a)  # (P, 3) b's centre in a's frame
+    cx, cy = centre[:, 0], centre[:, 1]
     rel = b[:, 6] - a[:, 6]
     cr, sr = torch.cos(rel)[:, None], torch.sin(rel)[:, None]  # (P, 1)
     tmpl = torch.tensor(_CCW, dtype=a.dtype, device=a.device)  # (4, 2)

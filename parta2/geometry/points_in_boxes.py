@@ -1,19 +1,19 @@
 """Which LiDAR points lie inside which boxes (DESIGN.md §2 box convention).
 
-Shape shorthand: N points, M boxes, P candidate (point, box) pairs.
+Shape shorthand: N points, M boxes, P candidate (point, box) pairs, Q (box, BEV row) runs.
 
-A point p is inside box b when, in b's frame ``q = R(-heading) (p - centre)``,
-``|q_x| <= dx/2 + eps``, ``|q_y| <= dy/2 + eps`` and ``|q_z| <= dz/2 + eps`` with
-``eps = POINT_IN_BOX_EPS`` (1e-5 m): points exactly on a face (and within
-10 micrometres of it, which absorbs float32 rounding of coordinates up to
-~100 m) count as inside. The test runs in float64.
+A point p is inside box b when, in b's frame ``q = R(-heading) (p - centre)``
+(:func:`~parta2.geometry.boxes.points_to_box_frame`), ``|q_x| <= dx/2 + eps``,
+``|q_y| <= dy/2 + eps`` and ``|q_z| <= dz/2 + eps`` with ``eps = POINT_IN_BOX_EPS``
+(1e-5 m): points exactly on a face (and within 10 micrometres of it, which absorbs
+float32 rounding of coordinates up to ~100 m) count as inside. The test runs in float64.
 
-Speed: points are sorted by x once; each box's candidate points are the x-slab
-of its axis-aligned bounding box, found by binary search, then cut to the
-AABB's y and z range (cheap, in the input dtype with 1 mm slack), and only the
-survivors get the exact test. No Python loop over points or boxes; memory is
-bounded by processing boxes in chunks of ``_CHUNK`` slab pairs. Not
-differentiable (inputs are detached).
+Speed: the exact test only sees the candidates of :func:`box_candidates`, the one
+candidate search of the package (also behind ``parta2.ops.roiaware_pool3d``): the
+points inside the union of the boxes' bounding boxes are sorted into fine BEV rows
+once, and each box looks up the points of its bounding rectangle row by row
+(``searchsorted``). Work is proportional to the points near boxes, not N x M; no
+Python loop over points or boxes. Not differentiable (inputs are detached).
 """
 
 from __future__ import annotations
@@ -21,16 +21,28 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from parta2.geometry.boxes import check_boxes, check_points
+from parta2.geometry.boxes import check_boxes, check_points, points_to_box_frame
 
-__all__ = ["points_in_boxes", "points_in_boxes_mask", "points_in_boxes_pairs", "POINT_IN_BOX_EPS"]
+__all__ = [
+    "points_in_boxes",
+    "points_in_boxes_mask",
+    "points_in_boxes_pairs",
+    "box_candidates",
+    "POINT_IN_BOX_EPS",
+]
 
 # Face tolerance in metres (see module docstring).
 POINT_IN_BOX_EPS = 1e-5
-# Slack (metres) of the cheap axis-aligned prefilter, far above float32 rounding.
-_AABB_SLACK = 1e-3
-# (point, box) slab pairs gathered at once.
-_CHUNK = 1 << 22
+# Extra slack (metres) of the candidate rectangles, so that rounding in the rectangle (in
+# the inputs' dtype) never drops a point the exact test would keep.
+_PREFILTER_SLACK = 1e-3
+# The BEV row height is the median box rectangle height / _ROWS_PER_BOX; columns are
+# _COLS_PER_ROW times finer. Both are only a speed trade-off (fewer rows: more candidates;
+# more: more lookups).
+_ROWS_PER_BOX = 8
+_COLS_PER_ROW = 8
+# Upper bound on rows / columns of the BEV lookup grid (keeps int64 keys far from overflow).
+_MAX_GRID_BINS = 2**20
 
 
 def _check(points: Tensor, boxes: Tensor, fn: str) -> tuple[Tensor, Tensor]:
@@ -63,51 +75,93 @@ def points_in_boxes_pairs(points: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor
 
 
 def _pairs(points: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor]:
-    dev = points.device
-    N, M = points.shape[0], boxes.shape[0]
-    empty = torch.zeros(0, dtype=torch.int64, device=dev)
-    if N == 0 or M == 0:
-        return empty, empty
+    pt_idx, box_idx = box_candidates(points, boxes, POINT_IN_BOX_EPS)
+    if pt_idx.numel() == 0:
+        return pt_idx, box_idx
     bxs = boxes.double()
-    c, s = torch.cos(bxs[:, 6]), torch.sin(bxs[:, 6])
-    hx, hy, hz = bxs[:, 3] * 0.5, bxs[:, 4] * 0.5, bxs[:, 5] * 0.5
-    # Axis-aligned half extents of the rotated boxes, with slack for the
-    # input-dtype prefilter (the exact test below is float64).
-    ex = (c.abs() * hx + s.abs() * hy + _AABB_SLACK).to(points.dtype)
-    ey = (s.abs() * hx + c.abs() * hy + _AABB_SLACK).to(points.dtype)
-    ez = (hz + _AABB_SLACK).to(points.dtype)
-    bx, by, bz = (boxes[:, k].contiguous() for k in range(3))
-    xs, order = torch.sort(points[:, 0])
-    ys, zs = points[:, 1][order], points[:, 2][order]
-    lo = torch.searchsorted(xs, bx - ex, side="left")  # (M,) x-slab of each box
-    hi = torch.searchsorted(xs, bx + ex, side="right")
-    counts = hi - lo
-    ends = torch.cumsum(counts, 0)
-    ia_list, ib_list = [], []
-    box = 0
-    while box < M:  # chunks of boxes holding at most _CHUNK slab pairs (>= 1 box)
-        base = int(ends[box - 1]) if box else 0
-        stop = min(max(int(torch.searchsorted(ends, base + _CHUNK, side="right")), box + 1), M)
-        total = int(ends[stop - 1]) - base
-        if total:
-            bi = torch.repeat_interleave(torch.arange(box, stop, device=dev), counts[box:stop])  # (T,)
-            rank = torch.arange(base, base + total, device=dev) - (ends - counts)[bi] + lo[bi]
-            near = ((ys[rank] - by[bi]).abs() <= ey[bi]) & ((zs[rank] - bz[bi]).abs() <= ez[bi])
-            bi, rank = bi[near], rank[near]
-            d = points[order[rank], 0:3].double() - bxs[bi, 0:3]  # (P, 3) exact test in float64
-            cb, sb = c[bi], s[bi]
-            qx = d[:, 0] * cb + d[:, 1] * sb
-            qy = -d[:, 0] * sb + d[:, 1] * cb
-            eps = POINT_IN_BOX_EPS
-            inside = (
-                (qx.abs() <= hx[bi] + eps) & (qy.abs() <= hy[bi] + eps) & (d[:, 2].abs() <= hz[bi] + eps)
-            )
-            ia_list.append(order[rank[inside]])
-            ib_list.append(bi[inside])
-        box = stop
-    if not ia_list:
+    q = points_to_box_frame(points.index_select(0, pt_idx).double(), bxs, box_idx)  # (P, 3) float64
+    half = (bxs[:, 3:6] * 0.5).index_select(0, box_idx)  # (P, 3)
+    inside = (q.abs() <= half + POINT_IN_BOX_EPS).all(dim=1)
+    return pt_idx[inside], box_idx[inside]
+
+
+def box_candidates(points: Tensor, boxes: Tensor, margin: float = POINT_IN_BOX_EPS) -> tuple[Tensor, Tensor]:
+    """A superset of the (point, box) pairs with the point within ``margin`` of the box.
+
+    The candidate search behind :func:`points_in_boxes_pairs` and RoI-aware pooling.
+    Each box's BEV bounding rectangle (of the box grown by ``margin`` per side, plus a
+    rounding slack) and z range are looked up on a fine BEV grid: the points inside the
+    union of all the rectangles and z ranges are sorted by the key ``row * ncols + col``,
+    and each rectangle covers, per row, one contiguous run of that order, found by
+    ``searchsorted``. Rows and columns are monotone floor maps, so the lookup never misses
+    a point of a rectangle. Arithmetic in the promoted dtype of the inputs (at least float32).
+
+    Args:
+        points: (N, 3+C) points (x, y, z used); non-finite points are never candidates.
+        boxes: (M, 7) finite LiDAR boxes, same device.
+        margin: the exact test's face tolerance (metres) the candidates must cover.
+
+    Returns:
+        ``(point_idx, box_idx)``: (P,) int64 each, grouped by box (ascending), within a box
+        by BEV row then column. Unvalidated; not differentiable.
+    """
+    device = points.device
+    empty = torch.zeros(0, dtype=torch.long, device=device)
+    if boxes.shape[0] == 0 or points.shape[0] == 0:
         return empty, empty
-    return torch.cat(ia_list), torch.cat(ib_list)
+    dtype = torch.promote_types(boxes.dtype, points.dtype)
+    if dtype in (torch.float16, torch.bfloat16):
+        dtype = torch.float32
+    boxes, xyz = boxes.detach().to(dtype), points.detach()[:, :3].to(dtype)
+    cos, sin = torch.cos(boxes[:, 6]).abs(), torch.sin(boxes[:, 6]).abs()
+    hx = boxes[:, 3] * 0.5 + margin
+    hy = boxes[:, 4] * 0.5 + margin
+    ex = cos * hx + sin * hy + _PREFILTER_SLACK  # (M,) half extents of the BEV rectangle
+    ey = sin * hx + cos * hy + _PREFILTER_SLACK
+    ez = boxes[:, 5] * 0.5 + _PREFILTER_SLACK
+    x0, x1 = boxes[:, 0] - ex, boxes[:, 0] + ex
+    y0, y1 = boxes[:, 1] - ey, boxes[:, 1] + ey
+    z0, z1 = boxes[:, 2] - ez, boxes[:, 2] + ez
+    ux0, ux1, uy0, uy1 = x0.min(), x1.max(), y0.min(), y1.max()
+    near = (
+        (xyz[:, 0] >= ux0) & (xyz[:, 0] <= ux1) & (xyz[:, 1] >= uy0) & (xyz[:, 1] <= uy1)
+        & (xyz[:, 2] >= z0.min()) & (xyz[:, 2] <= z1.max())
+    )  # (N,) also False for non-finite points
+    near_idx = near.nonzero().squeeze(1)  # (N',)
+    if near_idx.numel() == 0:
+        return empty, empty
+    row_h = torch.maximum(torch.median(2.0 * ey) / _ROWS_PER_BOX, (uy1 - uy0) / _MAX_GRID_BINS)
+    col_w = torch.maximum(row_h / _COLS_PER_ROW, (ux1 - ux0) / _MAX_GRID_BINS)
+    ncols = torch.floor((ux1 - ux0) / col_w).long() + 2
+
+    def row_of(y):
+        return torch.floor((y - uy0) / row_h).long()
+
+    def col_of(x):
+        return torch.floor((x - ux0) / col_w).long()
+
+    p = xyz.index_select(0, near_idx)
+    key = row_of(p[:, 1]) * ncols + col_of(p[:, 0])  # (N',)
+    key, order = torch.sort(key)
+
+    r0, r1 = row_of(y0), row_of(y1)  # (M,) first and last row of each rectangle
+    c0, c1 = col_of(x0), col_of(x1)
+    nrows = r1 - r0 + 1
+    run_box = torch.repeat_interleave(torch.arange(boxes.shape[0], device=device), nrows)  # (Q,)
+    run_row = r0.index_select(0, run_box) + _ragged_arange(nrows)  # (Q,)
+    lo = torch.searchsorted(key, run_row * ncols + c0.index_select(0, run_box))
+    hi = torch.searchsorted(key, run_row * ncols + c1.index_select(0, run_box), right=True)
+    count = hi - lo  # (Q,) candidates per (box, row) run
+    box_idx = torch.repeat_interleave(run_box, count)  # (P,)
+    pos = torch.repeat_interleave(lo, count) + _ragged_arange(count)
+    return near_idx.index_select(0, order.index_select(0, pos)), box_idx
+
+
+def _ragged_arange(counts: Tensor) -> Tensor:
+    """Concatenation of ``arange(c)`` for c in counts (1-D int64)."""
+    total = int(counts.sum())
+    starts = torch.cumsum(counts, 0) - counts
+    return torch.arange(total, device=counts.device) - torch.repeat_interleave(starts, counts)
 
 
 def points_in_boxes_mask(points: Tensor, boxes: Tensor) -> Tensor:

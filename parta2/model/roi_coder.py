@@ -32,7 +32,7 @@ import math
 import torch
 from torch import Tensor
 
-from parta2.geometry import limit_period
+from parta2.geometry import box_frame_to_points, limit_period, points_to_box_frame
 from parta2.geometry.coders import ResidualCoder
 
 __all__ = [
@@ -49,21 +49,14 @@ __all__ = [
 _CODER = ResidualCoder()
 
 
-def _rotate(xyz: Tensor, angle: Tensor) -> Tensor:
-    """Row-wise CCW rotation about +z: xyz (N, 3), angle (N,) -> (N, 3)."""
-    c, s = torch.cos(angle), torch.sin(angle)
-    x, y = xyz[:, 0], xyz[:, 1]
-    return torch.stack([x * c - y * s, x * s + y * c, xyz[:, 2]], dim=1)
-
-
 def to_canonical(points: Tensor, rois: Tensor) -> Tensor:
     """LiDAR points (N, 3) -> canonical coordinates (N, 3) of row-aligned RoIs (N, 7)."""
-    return _rotate(points[:, :3] - rois[:, :3], -rois[:, 6])
+    return points_to_box_frame(points, rois)
 
 
 def from_canonical(points: Tensor, rois: Tensor) -> Tensor:
     """Canonical coordinates (N, 3) of RoIs (N, 7) -> LiDAR points (N, 3)."""
-    return _rotate(points[:, :3], rois[:, 6]) + rois[:, :3]
+    return box_frame_to_points(points, rois)
 
 
 def boxes_to_canonical(boxes: Tensor, rois: Tensor) -> Tensor:

@@ -54,7 +54,7 @@ import torch
 from torch import Tensor, nn
 
 from parta2 import sparse as sp
-from parta2.geometry import enlarge_boxes, nms_bev_multiclass
+from parta2.geometry import enlarge_boxes, nms_bev_multiclass, points_to_box_frame
 from parta2.model.backbone import NormConfig, subm
 from parta2.model.config import LossWeights, ModelConfig, RoIHeadConfig
 from parta2.model.roi_coder import decode_refinement
@@ -154,10 +154,7 @@ def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch
     part_v, feat_v, occ_v = torch.cat(parts), torch.cat(feats), torch.cat(occs)
     if not use_part:  # cell-mean LiDAR xyz -> canonical xyz, empty cells stay 0
         box = pool_boxes.to(part_v.dtype).view(r, 1, 1, 1, 7)
-        d = part_v[..., :3] - box[..., :3]  # (R, X, Y, Z, 3)
-        cos, sin = torch.cos(box[..., 6]), torch.sin(box[..., 6])
-        canon = torch.stack([d[..., 0] * cos + d[..., 1] * sin,
-                             d[..., 1] * cos - d[..., 0] * sin, d[..., 2]], dim=-1)
+        canon = points_to_box_frame(part_v[..., :3], box)  # (R, X, Y, Z, 3)
         canon = canon * occ_v.unsqueeze(-1).to(canon.dtype)
         part_v = torch.cat([canon, part_v[..., 3:]], dim=-1)
     return PooledRoIs(part_v, feat_v, occ_v)

@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from parta2.geometry import box_frame_to_points
 from parta2.model.config import RoIHeadConfig
 from parta2.model.losses import smooth_l1, weighted_sum
 from parta2.model.roi_coder import boxes_to_canonical, decode_canonical, encode_refinement
@@ -43,11 +44,7 @@ def box_corners(boxes: Tensor) -> Tensor:
     """(N, 7) -> (N, 8, 3) corners, differentiable and unchecked (predictions may be wild)."""
     tmpl = boxes.new_tensor(_CORNERS) * 0.5  # (8, 3)
     local = boxes[:, None, 3:6] * tmpl  # (N, 8, 3)
-    c, s = torch.cos(boxes[:, 6:7]), torch.sin(boxes[:, 6:7])  # (N, 1)
-    x = local[..., 0] * c - local[..., 1] * s + boxes[:, 0:1]
-    y = local[..., 0] * s + local[..., 1] * c + boxes[:, 1:2]
-    z = local[..., 2] + boxes[:, 2:3]
-    return torch.stack([x, y, z], dim=-1)
+    return box_frame_to_points(local, boxes[:, None])  # (N, 8, 3)
 
 
 def corner_loss(pred: Tensor, gt: Tensor, beta: float = 1.0) -> Tensor:

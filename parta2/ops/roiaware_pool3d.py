@@ -11,12 +11,9 @@ per RoI, M (RoI, point) pairs with the point inside the RoI, U occupied (RoI, ce
 
 Frames. A RoI is a LiDAR box ``(x, y, z, dx, dy, dz, heading)`` as in DESIGN.md §2: (x, y, z) is
 the geometric centre, dx the length along the heading, heading the yaw about +z, CCW from +x,
-radians. The canonical (local) coordinates of a point p are ``R(-heading) (p - centre)``:
-X' along the heading (dx), Y' along dy, Z' up (dz)::
-
-    lx = (px - x) * cos(h) + (py - y) * sin(h)
-    ly = (py - y) * cos(h) - (px - x) * sin(h)
-    lz =  pz - z
+radians. The canonical (local) coordinates ``(lx, ly, lz)`` of a point p are its box-frame
+coordinates ``R(-heading) (p - centre)`` (``parta2.geometry.points_to_box_frame``): X' along
+the heading (dx), Y' along dy, Z' up (dz).
 
 Membership (the test of OpenPCDet's ``roiaware_pool3d_kernel.cu``, ``check_pt_in_box3d``, with
 a centre-based z): a point is in a RoI iff ``|lz| <= dz/2`` and ``|lx| < dx/2 + INSIDE_MARGIN``
@@ -38,10 +35,10 @@ the cell's points. ``max_points_per_voxel=K`` keeps only the K lowest-index poin
 (RoI, cell) (OpenPCDet keeps ``max_pts_each_voxel - 1`` points in index order; ``None`` keeps
 all). No gradient flows to ``rois`` or ``points`` (the cell assignment is piecewise constant).
 
-Work is proportional to the (RoI, point) pairs near RoIs, not R x N x S: points are sorted into
-BEV rows once, each RoI looks up the points of its bounding rectangle row by row
-(``searchsorted``), the exact test runs on those candidates only, and the reduction is a
-scatter over the occupied cells. Only the output itself is R x S x C.
+Work is proportional to the (RoI, point) pairs near RoIs, not R x N x S: the candidates come from
+``parta2.geometry.box_candidates`` (points sorted into BEV rows once, each RoI looks up the
+points of its bounding rectangle row by row), the exact test runs on those candidates only,
+and the reduction is a scatter over the occupied cells. Only the output itself is R x S x C.
 """
 
 from __future__ import annotations
@@ -51,19 +48,13 @@ from typing import NamedTuple
 
 import torch
 
+from parta2.geometry.boxes import points_to_box_frame
+from parta2.geometry.points_in_boxes import box_candidates
+
 __all__ = ["INSIDE_MARGIN", "RoIPointPairs", "RoIPoolResult", "roi_point_pairs", "roiaware_pool3d"]
 
 # Tolerance (metres) of the x/y inside test; OpenPCDet roiaware_pool3d_kernel.cu uses 1e-5.
 INSIDE_MARGIN = 1e-5
-# Extra slack (metres) of the candidate prefilter rectangle, so that rounding in the rectangle
-# never drops a point the exact test would keep (the exact test decides membership).
-_PREFILTER_SLACK = 1e-3
-# The BEV row height is the median RoI rectangle height / _ROWS_PER_ROI; columns are _COLS_PER_ROW
-# times finer. Both are only a speed trade-off (fewer rows: more candidates; more: more lookups).
-_ROWS_PER_ROI = 8
-_COLS_PER_ROW = 8
-# Upper bound on rows / columns of the BEV lookup grid (keeps int64 keys far from overflow).
-_MAX_GRID_BINS = 2**20
 
 _MODES = ("max", "avg")
 
@@ -248,19 +239,11 @@ def _inside_pairs(rois, points, size):
         dtype = torch.float32
     rois = rois.detach().to(dtype)
     xyz = points.detach().to(dtype)
-    roi_idx, pt_idx = _candidate_pairs(rois, xyz)
+    pt_idx, roi_idx = box_candidates(xyz, rois, INSIDE_MARGIN)  # (M',) each
 
-    half = rois[:, 3:6] * 0.5  # (R, 3)
-    per_roi = torch.stack(
-        [rois[:, 0], rois[:, 1], rois[:, 2], torch.cos(rois[:, 6]), torch.sin(rois[:, 6]),
-         half[:, 0], half[:, 1], half[:, 2], rois[:, 3], rois[:, 4], rois[:, 5]]
-    )  # (11, R)
-    cx, cy, cz, cos, sin, hx, hy, hz, dx, dy, dz = per_roi.index_select(1, roi_idx)  # (M',) each
-    px, py, pz = xyz.t().contiguous().index_select(1, pt_idx)  # (M',) each
-    sx, sy = px - cx, py - cy
-    lx = sx * cos + sy * sin
-    ly = sy * cos - sx * sin
-    lz = pz - cz
+    lx, ly, lz = points_to_box_frame(xyz.index_select(0, pt_idx), rois, roi_idx).unbind(1)  # (M',)
+    sizes = rois[:, 3:6]  # (R, 3)
+    hx, hy, hz, dx, dy, dz = torch.cat([sizes * 0.5, sizes], dim=1).t().index_select(1, roi_idx)
     inside = (lz.abs() <= hz) & (lx.abs() < hx + INSIDE_MARGIN) & (ly.abs() < hy + INSIDE_MARGIN)
     keep = inside.nonzero().squeeze(1)  # (M,)
     rows = [roi_idx, pt_idx]
@@ -268,69 +251,6 @@ def _inside_pairs(rois, points, size):
         rows.append(torch.floor((local + h) * n / extent).long().clamp_(0, n - 1))
     out = torch.stack(rows).index_select(1, keep)  # (5, M): roi, point, ix, iy, iz
     return out[0], out[1], out[2:].t()  # (M,), (M,), (M, 3)
-
-
-def _candidate_pairs(rois, xyz):
-    """A superset of the inside (roi_idx, pt_idx) pairs, found through a BEV row lookup.
-
-    Points inside the union of the RoIs' bounding boxes are sorted by the key
-    ``row * ncols + col`` of a fine BEV grid; each RoI's bounding rectangle then covers, per
-    row, one contiguous run of that order, found by ``searchsorted``. Rows and columns are
-    computed by monotone floor maps, so the lookup never misses a point of the rectangle.
-    """
-    device = xyz.device
-    empty = torch.zeros(0, dtype=torch.long, device=device)
-    if rois.shape[0] == 0 or xyz.shape[0] == 0:
-        return empty, empty
-    cos, sin = torch.cos(rois[:, 6]).abs(), torch.sin(rois[:, 6]).abs()
-    hx = rois[:, 3] * 0.5 + INSIDE_MARGIN
-    hy = rois[:, 4] * 0.5 + INSIDE_MARGIN
-    ex = cos * hx + sin * hy + _PREFILTER_SLACK  # (R,) half extents of the BEV rectangle
-    ey = sin * hx + cos * hy + _PREFILTER_SLACK
-    ez = rois[:, 5] * 0.5 + _PREFILTER_SLACK
-    x0, x1 = rois[:, 0] - ex, rois[:, 0] + ex
-    y0, y1 = rois[:, 1] - ey, rois[:, 1] + ey
-    z0, z1 = rois[:, 2] - ez, rois[:, 2] + ez
-    ux0, ux1, uy0, uy1 = x0.min(), x1.max(), y0.min(), y1.max()
-    near = (
-        (xyz[:, 0] >= ux0) & (xyz[:, 0] <= ux1) & (xyz[:, 1] >= uy0) & (xyz[:, 1] <= uy1)
-        & (xyz[:, 2] >= z0.min()) & (xyz[:, 2] <= z1.max())
-    )  # (N,) also False for non-finite points
-    near_idx = near.nonzero().squeeze(1)  # (N',)
-    if near_idx.numel() == 0:
-        return empty, empty
-    row_h = torch.maximum(torch.median(2.0 * ey) / _ROWS_PER_ROI, (uy1 - uy0) / _MAX_GRID_BINS)
-    col_w = torch.maximum(row_h / _COLS_PER_ROW, (ux1 - ux0) / _MAX_GRID_BINS)
-    ncols = torch.floor((ux1 - ux0) / col_w).long() + 2
-
-    def row_of(y):
-        return torch.floor((y - uy0) / row_h).long()
-
-    def col_of(x):
-        return torch.floor((x - ux0) / col_w).long()
-
-    p = xyz.index_select(0, near_idx)
-    key = row_of(p[:, 1]) * ncols + col_of(p[:, 0])  # (N',)
-    key, order = torch.sort(key)
-
-    r0, r1 = row_of(y0), row_of(y1)  # (R,) first and last row of each rectangle
-    c0, c1 = col_of(x0), col_of(x1)
-    nrows = r1 - r0 + 1
-    run_roi = torch.repeat_interleave(torch.arange(rois.shape[0], device=device), nrows)  # (Q,)
-    run_row = r0.index_select(0, run_roi) + _ragged_arange(nrows)  # (Q,)
-    lo = torch.searchsorted(key, run_row * ncols + c0.index_select(0, run_roi))
-    hi = torch.searchsorted(key, run_row * ncols + c1.index_select(0, run_roi), right=True)
-    count = hi - lo  # (Q,) candidates per (RoI, row) run
-    roi_idx = torch.repeat_interleave(run_roi, count)  # (M',)
-    pos = torch.repeat_interleave(lo, count) + _ragged_arange(count)
-    return roi_idx, near_idx.index_select(0, order.index_select(0, pos))
-
-
-def _ragged_arange(counts):
-    """Concatenation of ``arange(c)`` for c in counts (1-D int64)."""
-    total = int(counts.sum())
-    starts = torch.cumsum(counts, 0) - counts
-    return torch.arange(total, device=counts.device) - torch.repeat_interleave(starts, counts)
 
 
 # --------------------------------------------------------------------------- validation

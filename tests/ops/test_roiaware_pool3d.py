@@ -395,14 +395,14 @@ def test_bad_input_raises_value_error(kwargs, match):
 
 
 def test_candidate_prefilter_scales_with_points_near_rois():
-    from parta2.ops.roiaware_pool3d import _candidate_pairs
+    from parta2.geometry import box_candidates
 
     gen = torch.Generator().manual_seed(9)
     points = torch.rand(20000, 3, generator=gen) * torch.tensor([70.0, 80.0, 4.0])
     rois = torch.cat([torch.rand(64, 3, generator=gen) * torch.tensor([70.0, 80.0, 4.0]),
                       torch.tensor([[3.9, 1.6, 1.56]]).expand(64, 3),
                       torch.rand(64, 1, generator=gen) * 6], dim=1)
-    roi_idx, pt_idx = _candidate_pairs(rois, points)
+    pt_idx, roi_idx = box_candidates(points, rois)
     inside = roi_point_pairs(rois, points, 2).roi_index.numel()
     assert inside > 0
     # BEV rectangles of the rotated boxes (z is left to the exact test), not R x N = 1.28 M
