@@ -1,4 +1,5 @@
-"""The package's import graph: no cycle, no arrow that runs upward, no argparse below the CLI.
+"""The package's architecture: no import cycle, no arrow that runs upward, no argparse below
+the CLI, and one home for the ideas that used to be written several times.
 
 Every ``import`` statement of ``parta2/`` counts, function-local ones included
 (they are how cycles hide). The layers, bottom to top (a module may import its
@@ -20,6 +21,7 @@ each other):
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -180,3 +182,25 @@ def test_the_walker_sees_function_local_imports(tmp_path):
 def test_the_kitti_label_conversion_is_written_once(needle):
     hits = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*.py") if needle in p.read_text()]
     assert len(hits) == 1, f"the KITTI label -> LiDAR box reorder appears in {hits}"
+
+
+# ``A * cos + B * sin``: the x' term of a rotation into a box's frame, however it is spelled.
+_TERM = r"[\w\[\]\.\(\) ,:-]+?"
+_ROTATION = re.compile(rf"({_TERM})\s*\*\s*(\w*cos\w*(?:\([^()]*\))?|c)\s*\+\s*({_TERM})\s*\*\s*"
+                       rf"(\w*sin\w*(?:\([^()]*\))?|s)(?!\w)")
+
+
+def test_the_box_frame_rotation_is_written_once():
+    """``R(-heading)(p - centre)`` lives in ``geometry.boxes.points_to_box_frame``; the data
+    pipeline, points_in_boxes, roiaware_pool3d, the part targets and stage II call it.
+    (The synthetic world's own scene geometry is not a box frame and is left out.)"""
+    hits = []
+    for path in sorted(ROOT.rglob("*.py")):
+        if "synthetic" in path.parts:
+            continue
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            if not line.strip().startswith("#") and _ROTATION.search(line):
+                hits.append(f"{path.relative_to(ROOT)}:{number}")
+    assert len(hits) == 1 and hits[0].startswith("geometry/boxes.py:"), hits
+    assert _ROTATION.search("lx = (px - x) * cos(h) + (py - y) * sin(h)")  # the old spellings
+    assert _ROTATION.search("d[..., 0] * cos + d[..., 1] * sin,")
