@@ -49,6 +49,11 @@ model:
     test: {pre_max: 9000, post_max: 100, iou_threshold: 0.7}
   roi_head:
     pool_size: [14, 14, 14]
+    # §3.4: G (one SubM conv, 4 -> C) on the pooled part locations, concatenated with the
+    # max-pooled features, sparse convs, 2x2x2 max-pool to 7^3 with 128 channels
+    aggregation: paper
+    merge_channels: [128, 128]
+    post_pool_channels: [128, 128]
     roi_per_image: 128
     fg_fraction: 0.5
     fg_iou: 0.55

@@ -41,6 +41,10 @@ model:
     test: {pre_max: 9000, post_max: 100, iou_threshold: 0.7}
   roi_head:
     pool_size: [14, 14, 14]
+    # the two-branch head (mmdetection3d's; the paper's G-then-concat head is the default,
+    # see the KITTI configs): every figure of these CPU configs was measured with it
+    aggregation: sparse_conv
+    post_pool_channels: [128, 256]
     roi_per_image: 128
     fg_fraction: 0.5
     fg_iou: 0.55

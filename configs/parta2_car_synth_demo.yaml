@@ -74,6 +74,8 @@ model:
   roi_head:
     pool_size: [14, 14, 14]
     pool_extra_width: [1.6, 0.8, 0.8]
+    aggregation: sparse_conv           # the two-branch head every demo figure was measured with
+    post_pool_channels: [128, 256]
     roi_per_image: 64
     fg_fraction: 0.5
     fg_iou: 0.55

@@ -33,10 +33,17 @@ model:
       - {class_name: Pedestrian, size: [0.8, 0.6, 1.73]}
       - {class_name: Cyclist, size: [1.76, 0.6, 1.73]}
   proposal:
-    train: {pre_max: 9000, post_max: 512, iou_threshold: 0.8}
-    test: {pre_max: 9000, post_max: 100, iou_threshold: 0.85}
+    # candidates from every point ranked by score (the free variant's default keeps only the
+    # predicted foreground, score >= 0.5, as the paper): the ablation's free figures were
+    # measured with this
+    train: {pre_max: 9000, post_max: 512, iou_threshold: 0.8, score_threshold: 0.0}
+    test: {pre_max: 9000, post_max: 100, iou_threshold: 0.85, score_threshold: 0.0}
   roi_head:
     pool_size: [14, 14, 14]
+    # the two-branch head (mmdetection3d's; the paper's G-then-concat head is the default,
+    # see the KITTI configs): every figure of these CPU configs was measured with it
+    aggregation: sparse_conv
+    post_pool_channels: [128, 256]
     roi_per_image: 128
     fg_fraction: 0.5
     fg_iou: 0.55

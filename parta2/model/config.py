@@ -16,6 +16,7 @@ backbone.decoder_fusion           ``"residual"``       ``"concat"``
 point_head.multiclass_seg         False                True
 point_head.fc_channels            ()                   ()
 proposal.test.iou_threshold       0.7                  0.85
+proposal.*.score_threshold        0.0                  0.5 (foreground points)
 ================================  ===================  ===================
 
 Ablation switches (paper Tables 2-9, DESIGN.md §4 last paragraph) are keys,
@@ -29,7 +30,9 @@ not code forks:
   predicted part locations (paper Table 7, tab:exp_part).
 * ``roi_head.fixed_size_pooling``: PointRCNN-like fixed-size RoI pooling
   instead of RoI-aware pooling (paper Table 2, tab:roiaware; semantics owned by stage II).
-* ``roi_head.aggregation``: ``"sparse_conv"`` (paper) or ``"fc"`` (Tables 2 and 4, tab:roiaware / tab:pa).
+* ``roi_head.aggregation``: ``"paper"`` (§3.4: G(part) ‖ pooled features, then the
+  sparse convs), ``"sparse_conv"`` (both volumes through SubM branches first:
+  mmdetection3d's PartA2 head) or ``"fc"`` (Tables 2 and 4, tab:roiaware / tab:pa).
 * ``roi_head.pool_size``: RoI grid size (Table 3, tab:roisize: 6 .. 14+).
 * ``roi_head.score_type``: ``"iou"`` (IoU-guided, paper eq. iou_cls) or ``"cls"``
   (Table 8, tab:nms_score).
@@ -249,13 +252,16 @@ class NMSConfig:
         pre_max: top-k boxes by score before NMS, per frame.
         post_max: at most this many RoIs per frame after NMS.
         iou_threshold: rotated BEV IoU of the NMS (``None``: variant default).
-        score_threshold: boxes below this stage-I score are dropped first.
+        score_threshold: boxes below this stage-I score are dropped first (``None``:
+            variant default — Part-A²-free 0.5: the paper makes proposals only from the
+            points predicted as foreground, and a free candidate's score is its point's
+            segmentation probability; anchor 0: every anchor is a candidate).
     """
 
     pre_max: int = 9000
     post_max: int = 512
     iou_threshold: float | None = 0.8
-    score_threshold: float = 0.0
+    score_threshold: float | None = None
 
 
 @dataclass
@@ -286,12 +292,21 @@ class RoIHeadConfig:
             (paper, OpenPCDet). Enlarged, stage II also sees the points just outside the
             RoI: the ground below it and the rest of a car longer than its proposal.
             Targets and decoding stay relative to the RoI.
-        aggregation: ``"sparse_conv"`` (paper) or ``"fc"`` (Tables 2 and 4 ablations).
-        part_channels: SubM widths of the part branch (4 -> 64 -> 64).
-        feature_channels: SubM widths of the feature branch (C -> 64 -> 64).
-        merge_channels: SubM widths after concat, before the 2x2x2 max-pool.
-        post_pool_channels: SubM widths after the max-pool (128 -> 256).
-        shared_fc: shared FC widths after flattening.
+        aggregation: ``"paper"`` — §3.4: one SubM conv G lifts the 4 pooled part channels
+            to the point-feature width C and is concatenated with the max-pooled features
+            as they are (``Q_roi = [G(Q_part), Q_sem]``), then ``merge_channels`` SubM convs,
+            the 2x2x2 max-pool to 7^3 and ``post_pool_channels`` (the paper: 128 channels at
+            7^3); ``"sparse_conv"`` — both pooled volumes first go through their own SubM
+            stacks (``part_channels``, ``feature_channels``; mmdetection3d's PartA2 bbox
+            head, and the structure of OpenPCDet's conv_part / conv_rpn branches), then
+            the same merge / pool / post stages; ``"fc"`` — flattened as they are (Tables
+            2 and 4 ablations).
+        part_channels: SubM widths of the part branch of ``sparse_conv`` (4 -> 64 -> 64).
+        feature_channels: SubM widths of the feature branch of ``sparse_conv`` (C -> 64 -> 64).
+        merge_channels: SubM widths after concat, before the 2x2x2 max-pool (128, 128).
+        post_pool_channels: SubM widths after the max-pool (paper: 128 at 7^3; the
+            mmdetection3d head: 128 -> 256).
+        shared_fc: shared FC widths after flattening (paper silent; mmdetection3d 512 x 3).
         cls_fc / reg_fc: score and box branch FC widths.
         dropout: dropout of the FC layers.
         fc_norm: BatchNorm1d in the FC layers (paper / OpenPCDet). ``False`` gives Linear
@@ -333,11 +348,11 @@ class RoIHeadConfig:
     pool_max_points_per_voxel: int = 128
     fixed_size_pooling: bool = False
     pool_extra_width: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    aggregation: Literal["sparse_conv", "fc"] = "sparse_conv"
+    aggregation: Literal["paper", "sparse_conv", "fc"] = "paper"
     part_channels: tuple[int, ...] = (64, 64)
     feature_channels: tuple[int, ...] = (64, 64)
     merge_channels: tuple[int, ...] = (128, 128)
-    post_pool_channels: tuple[int, ...] = (128, 256)
+    post_pool_channels: tuple[int, ...] = (128, 128)
     shared_fc: tuple[int, ...] = (512, 512, 512)
     cls_fc: tuple[int, ...] = (256, 256)
     reg_fc: tuple[int, ...] = (256, 256)
@@ -365,7 +380,7 @@ class RoIHeadConfig:
     code_weights: tuple[float, float, float, float, float, float, float] = (1.0,) * 7
 
     def __post_init__(self) -> None:
-        if self.aggregation == "sparse_conv" and self.downsample and any(
+        if self.aggregation != "fc" and self.downsample and any(
             int(n) % 2 for n in self.pool_size
         ):
             raise ValueError(
@@ -414,12 +429,14 @@ _VARIANT_DEFAULTS = {
         "decoder_fusion": "residual",
         "multiclass_seg": False,
         "test_nms": 0.7,
+        "proposal_score": 0.0,
     },
     "free": {
         "decoder_channels": (128, 128, 128, 128),
         "decoder_fusion": "concat",
         "multiclass_seg": True,
         "test_nms": 0.85,
+        "proposal_score": 0.5,
     },
 }
 
@@ -468,6 +485,8 @@ class ModelConfig:
         for mode in (self.proposal.train, self.proposal.test):
             if mode.iou_threshold is None:
                 mode.iou_threshold = d["test_nms"]
+            if mode.score_threshold is None:
+                mode.score_threshold = d["proposal_score"]
         if self.variant == "free" and not self.point_head.multiclass_seg:
             raise ValueError("variant 'free' needs point_head.multiclass_seg: true (class per point)")
         for name, mode in (("train", self.proposal.train), ("test", self.proposal.test)):

@@ -1,22 +1,25 @@
 """Stage II of Part-A²: RoI-aware pooling, part aggregation, IoU-guided scoring, refinement.
 
-Paper §3.2-3.4; structure as DESIGN.md §4 "Stage-II head" (OpenPCDet ``PartA2FCHead``).
-Shape shorthand: B batch, P stage-I points, C point-feature channels (16 anchor,
-128 free), R RoIs of the batch (sorted by frame), (X, Y, Z) the pooling grid
-``roi_head.pool_size`` (14^3), U occupied RoI voxels, F flattened feature length.
+Paper §3.2-3.4 (DESIGN.md §4 "Stage-II head"). Shape shorthand: B batch, P stage-I
+points, C point-feature channels (16 anchor, 128 free), R RoIs of the batch (sorted by
+frame), (X, Y, Z) the pooling grid ``roi_head.pool_size`` (14^3), U occupied RoI voxels,
+F flattened feature length.
 
 Data flow::
 
     points (P) + RoIs (R) ─ roiaware_pool3d, per frame, in the RoI's canonical frame
         part (R,X,Y,Z,4) = avg [part location (3), seg score]     (no grad)
         sem  (R,X,Y,Z,C) = max backbone features                  (grad to the backbone)
-    ─ aggregation ─ (R, F)
-        sparse_conv: active sites = occupied voxels, SparseTensor batch index = RoI
-            index, spatial shape (X, Y, Z); part SubM 4→64→64 ‖ sem SubM C→64→64;
-            concat (128); SubM 128→128 ×2; SparseMaxPool 2×2×2 → (X/2, Y/2, Z/2);
-            SubM 128→128→256; dense (R, 256, 7, 7, 7) → F = 256·343
+    ─ aggregation ─ (R, F); sparse ones: active sites = occupied voxels, SparseTensor batch
+      index = RoI index, spatial shape (X, Y, Z)
+        paper (§3.4, the default): G = SubM 4→C on part ‖ sem as it is → 2C;
+            SubM 2C→128→128; SparseMaxPool 2×2×2 → (X/2, Y/2, Z/2); SubM 128→128→128;
+            dense (R, 128, 7, 7, 7) → F = 128·343
+        sparse_conv (mmdetection3d's PartA2 bbox head): part SubM 4→64→64 ‖ sem SubM
+            C→64→64 → 128; SubM 128→128 ×2; max-pool; SubM 128→128→256 (the small
+            synthetic configs) → F = 256·343
         fc (Table 4 ablation): concat [part, sem] (R, 4+C, X, Y, Z) flattened
-    ─ shared FC 512 ×3 (Linear + BN + ReLU, dropout between; DESIGN §4 — OpenPCDet uses 256 ×3)
+    ─ shared FC 512 ×3 (Linear + BN + ReLU, dropout between; paper silent, mmdetection3d's)
     ─ score branch FC 256, 256 → 1 (logit);  box branch FC 256, 256 → 7 (residuals)
 
 Pooled channels. The 4 "part" channels are the predicted part locations (zeroed for
@@ -170,14 +173,24 @@ def _subm_stack(cin: int, widths: tuple[int, ...], key: str, norm: NormConfig) -
 
 
 class SparseAggregation(nn.Module):
-    """The paper's part aggregation: SubM convs on the occupied RoI voxels (module docstring)."""
+    """Part aggregation by SubM convs on the occupied RoI voxels (module docstring).
+
+    ``cfg.aggregation == "paper"``: the part branch is the single SubM conv G (4 -> C) and the
+    pooled features join unchanged; ``"sparse_conv"``: the ``part_channels`` and
+    ``feature_channels`` SubM stacks.
+    """
 
     def __init__(self, feature_channels: int, cfg: RoIHeadConfig, norm: NormConfig):
         super().__init__()
         self.pool_size = tuple(int(n) for n in cfg.pool_size)
-        self.part = _subm_stack(PART_CHANNELS, tuple(cfg.part_channels), "roi_subm1", norm)
-        self.sem = _subm_stack(feature_channels, tuple(cfg.feature_channels), "roi_subm1", norm)
-        merged = int(cfg.part_channels[-1]) + int(cfg.feature_channels[-1])
+        if cfg.aggregation == "paper":
+            part_widths, sem_widths = (feature_channels,), ()
+        else:
+            part_widths, sem_widths = tuple(cfg.part_channels), tuple(cfg.feature_channels)
+        self.part = _subm_stack(PART_CHANNELS, part_widths, "roi_subm1", norm)
+        self.sem = _subm_stack(feature_channels, sem_widths, "roi_subm1", norm)
+        merged = (int(part_widths[-1]) if part_widths else PART_CHANNELS) + (
+            int(sem_widths[-1]) if sem_widths else feature_channels)
         self.merge = _subm_stack(merged, tuple(cfg.merge_channels), "roi_subm1", norm)
         self.down = sp.SparseMaxPool3d(2, 2) if cfg.downsample else None
         c = int(cfg.merge_channels[-1]) if cfg.merge_channels else merged
@@ -373,10 +386,11 @@ def build_roi_head(cfg: ModelConfig, class_names: list[str],
     :func:`parta2.model.builder.build_model` (the variant's anchor sizes or bin-coder priors)."""
     rh = cfg.roi_head
     c = cfg.point_feature_channels
-    if rh.aggregation == "sparse_conv":
+    if rh.aggregation in ("paper", "sparse_conv"):
         agg: nn.Module = SparseAggregation(c, rh, NormConfig(eps=cfg.bn_eps, momentum=cfg.bn_momentum))
     elif rh.aggregation == "fc":
         agg = FCAggregation(c, rh)
     else:
-        raise ValueError(f"roi_head.aggregation must be 'sparse_conv' or 'fc', got {rh.aggregation!r}")
+        raise ValueError(f"roi_head.aggregation must be 'paper', 'sparse_conv' or 'fc', "
+                         f"got {rh.aggregation!r}")
     return RoIHead(rh, agg, class_names, class_sizes, cfg.use_part_supervision, cfg.loss)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from model_testkit import CLASSES, car, make_batch, person, surface_frame
 
@@ -63,3 +64,21 @@ def test_free_head_decode_uses_predicted_class_and_loss_is_zero_without_foregrou
     assert float(loss.detach()) == 0.0
     loss.backward()
     assert feats.grad is not None and float(feats.grad.abs().sum()) == 0.0
+
+
+def test_free_proposals_come_only_from_predicted_foreground_points():
+    """Paper §3.1.3: a proposal from "each point that is predicted as foreground". A free
+    candidate's score is its point's segmentation probability, so the free variant's proposal
+    layer keeps scores >= 0.5 by default; the anchor variant keeps every anchor."""
+    from parta2.model.config import ModelConfig
+    from parta2.model.proposal_layer import ProposalLayer
+
+    free = ModelConfig(variant="free")
+    assert free.proposal.train.score_threshold == free.proposal.test.score_threshold == 0.5
+    assert ModelConfig(variant="anchor").proposal.test.score_threshold == 0.0
+    boxes = torch.tensor([[5.0 + 5 * i, 0.0, -1.0, 3.9, 1.6, 1.5, 0.0] for i in range(4)])
+    scores = torch.tensor([0.9, 0.4, 0.6, 0.2])
+    layer = ProposalLayer(free.proposal).eval()
+    props = layer(boxes, scores, torch.ones(4, dtype=torch.int64), torch.zeros(4, dtype=torch.int64), 1)
+    kept = props.roi_scores[0][props.roi_labels[0] > 0]
+    assert kept.tolist() == [pytest.approx(0.9), pytest.approx(0.6)]

@@ -267,3 +267,35 @@ def test_postprocess_threshold_class_aware_nms_and_cap():
     assert len(dets[1]) == 1 and dets[1].frame_id == "b"
     capped = postprocess(boxes, scores, labels, batch_idx, 2, RoIHeadConfig(max_detections=1), CLASSES)
     assert [len(d) for d in capped] == [1, 1]
+
+
+@pytest.mark.parametrize("variant", ["anchor", "free"])
+def test_the_papers_aggregation_is_g_then_concat(variant):
+    """``aggregation: paper`` (§3.4): one SubM conv G lifts the 4 part channels to C, the pooled
+    features join as they are, 2C -> 128 -> 128, max-pool to 7^3, 128 channels at 7^3."""
+    torch.manual_seed(0)
+    cfg = full_config(variant, roi={"aggregation": "paper", "post_pool_channels": [128, 128]})
+    model = build_model(cfg, CLASSES)
+    agg = model.roi_head.aggregation
+    c = cfg.point_feature_channels
+    convs = lambda m: [w for n, w in m.named_parameters() if w.dim() == 5]  # noqa: E731
+    assert [tuple(w.shape) for w in convs(agg.part)] == [(c, 3, 3, 3, 4)]  # G alone
+    assert convs(agg.sem) == []  # Q_sem unchanged
+    assert tuple(convs(agg.merge)[0].shape) == (128, 3, 3, 3, 2 * c)
+    assert agg.out_features == 128 * 7 ** 3
+    losses = train_step(model, tiny_batch(training=True, frames=1))
+    assert set(losses.terms()) == STAGE_ONE_TERMS[variant] | ROI_TERMS
+    g = convs(agg.part)[0]
+    assert g.grad is not None and float(g.grad.abs().sum()) > 0
+    merge = convs(agg.merge)[0].grad  # (128, 3, 3, 3, 2C): [G(part) | pooled features]
+    assert float(merge[..., :c].abs().sum()) > 0 and float(merge[..., c:].abs().sum()) > 0
+
+
+def test_the_kitti_configs_use_the_papers_head_and_the_small_ones_name_theirs():
+    from parta2.engine.config import load_config
+
+    for variant in ("anchor", "free"):
+        rh = load_config(CONFIGS / f"parta2_{variant}_kitti.yaml").model.roi_head
+        assert (rh.aggregation, tuple(rh.post_pool_channels)) == ("paper", (128, 128))
+        rh = load_config(CONFIGS / f"parta2_{variant}_synth_small.yaml").model.roi_head
+        assert (rh.aggregation, tuple(rh.post_pool_channels)) == ("sparse_conv", (128, 256))
