@@ -12,6 +12,7 @@ the top-level :class:`Config` that groups the sections.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import types
 import typing
@@ -107,11 +108,33 @@ def _convert(value: Any, tp: Any, key: str) -> Any:
     return value
 
 
-def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
+def _section_default(f: dataclasses.Field) -> Any:
+    """The default instance of a section field, when it is not just its class's defaults.
+
+    ``test: NMSConfig = field(default_factory=lambda: NMSConfig(9000, 100, None))`` has one;
+    ``proposal: ProposalConfig = field(default_factory=ProposalConfig)`` has none (its class
+    defaults are the section's, and building it here would run a parent's ``__post_init__``
+    resolution too early).
+    """
+    if f.default is not dataclasses.MISSING:
+        value = f.default
+    elif f.default_factory is not dataclasses.MISSING and not (
+        isinstance(f.default_factory, type) and dataclasses.is_dataclass(f.default_factory)
+    ):
+        value = f.default_factory()
+    else:
+        return None
+    return value if dataclasses.is_dataclass(value) and not isinstance(value, type) else None
+
+
+def from_dict(cls: type[T], data: dict | None, prefix: str = "", base: Any = None) -> T:
     """Build dataclass ``cls`` from a plain mapping, validating every key.
 
-    Missing keys take the dataclass defaults; unknown keys raise
-    :class:`ConfigError` naming the dotted key and listing the valid ones.
+    Missing keys take the defaults of the section: ``base``'s values when given,
+    else the dataclass defaults. A partial mapping for a nested section is merged
+    onto that section's own default (``proposal.test: {pre_max: 1024}`` keeps the
+    test-time ``post_max`` 100, not the class default of the field type). Unknown
+    keys raise :class:`ConfigError` naming the dotted key and listing the valid ones.
     """
     data = {} if data is None else data
     if not isinstance(data, dict):
@@ -126,9 +149,15 @@ def from_dict(cls: type[T], data: dict | None, prefix: str = "") -> T:
             f" (valid keys{' of ' + prefix if prefix else ''}: {', '.join(sorted(fields))})"
         )
     kwargs = {}
+    if base is not None:
+        kwargs = {name: copy.deepcopy(getattr(base, name)) for name in fields if name not in data}
     for name, value in data.items():
         key = f"{prefix}.{name}" if prefix else name
-        kwargs[name] = _convert(value, hints[name], key)
+        section = getattr(base, name) if base is not None else _section_default(fields[name])
+        if isinstance(value, dict) and dataclasses.is_dataclass(section):
+            kwargs[name] = from_dict(type(section), value, prefix=key, base=section)
+        else:
+            kwargs[name] = _convert(value, hints[name], key)
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
@@ -172,8 +201,6 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
     Intermediate mappings are created as needed; whether the key exists is
     checked afterwards by :func:`from_dict`, which names it if not.
     """
-    import copy
-
     out = copy.deepcopy(data) if data else {}
     for text in overrides:
         path, value = parse_override(text)

@@ -68,7 +68,9 @@ class SamplerConfig:
         enabled: use GT sampling in training (needs ``parta2 prepare`` first).
         sample_groups: per class, the *target* number of objects of that class
             in the scene; a scene with n of them already gets up to
-            ``target - n`` pasted (OpenPCDet's ``LIMIT_WHOLE_SCENE``).
+            ``target - n`` pasted (OpenPCDet's ``LIMIT_WHOLE_SCENE``). A value, not a
+            section: a mapping given (YAML or ``--set data.sampler.sample_groups.Car=15``)
+            replaces the whole default, so list every class you sample.
         min_points: database objects with fewer LiDAR points are never sampled.
         filter_difficulty: database objects with these KITTI difficulties are
             never sampled (OpenPCDet drops -1, i.e. none of easy/moderate/hard).
