@@ -16,6 +16,10 @@ Loss (paper eq. reg_loss, ``L_box``), on foreground points only, divided by
 
     sum_{u in x, y, heading} CE(bin_u) + smoothL1(res_u of the GT bin)
   + sum_{v in z, l, w, h}    smoothL1(res_v)
+
+The x and y terms count only for points whose box centre lies within the search
+range ``[-S, S)`` of them (``BinTargets.in_range``): the far end of a long object
+(a 10 m truck's bumper is 5 m from its centre) has no right centre bin.
 """
 
 from __future__ import annotations
@@ -67,12 +71,19 @@ class FreeHead(nn.Module):
         gt = targets.gt_boxes[fg]
         t = self.coder.encode(points.coords[fg], gt, self.mean_sizes[targets.labels[fg] - 1].to(gt.dtype))
         beta = self.cfg.smooth_l1_beta
-        loss = (
+        centre = (
             F.cross_entropy(p.x_logits, t.bin_x, reduction="none")
             + F.cross_entropy(p.y_logits, t.bin_y, reduction="none")
-            + F.cross_entropy(p.heading_logits, t.bin_heading, reduction="none")
             + smooth_l1(take_bin(p.x_res, t.bin_x), t.res_x, beta)
             + smooth_l1(take_bin(p.y_res, t.bin_y), t.res_y, beta)
+        )  # (P_fg,)
+        # A point farther than S from its box centre (along x or y) has no centre bin: its
+        # clamped target would teach the border bin with a wrong residual, so only its heading,
+        # z and size terms count.
+        centre = torch.where(t.in_range, centre, torch.zeros_like(centre))
+        loss = (
+            centre
+            + F.cross_entropy(p.heading_logits, t.bin_heading, reduction="none")
             + smooth_l1(take_bin(p.heading_res, t.bin_heading), t.res_heading, beta)
             + smooth_l1(p.z_res, t.res_z, beta)
             + smooth_l1(p.size_res, t.res_size, beta).sum(dim=1)

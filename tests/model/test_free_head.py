@@ -63,3 +63,32 @@ def test_free_head_decode_uses_predicted_class_and_loss_is_zero_without_foregrou
     assert float(loss.detach()) == 0.0
     loss.backward()
     assert feats.grad is not None and float(feats.grad.abs().sum()) == 0.0
+
+
+def test_points_beyond_the_search_range_train_no_centre_bin_but_heading_and_size():
+    """A 10 m truck: its far points are > S = 3 m from the centre along x, so their clamped
+    x bin / residual would teach the border bin; only their heading, z and size terms count."""
+    cfg = FreeHeadConfig()
+    head = FreeHead(128, CLASSES, cfg)
+    truck = torch.tensor([20.0, 1.0, -0.2, 10.0, 2.5, 3.5, 0.0])
+    xs = torch.linspace(15.2, 24.8, 25)
+    p = len(xs)
+    coords = torch.stack([xs, torch.full((p,), 1.3), torch.full((p,), -0.5)], dim=1)
+    pts = PointOutputs(batch_idx=torch.zeros(p, dtype=torch.int64), coords=coords,
+                       features=torch.zeros(p, 128), seg_logits=torch.zeros(p, 3),
+                       part_logits=torch.zeros(p, 3), seg_scores=torch.ones(p),
+                       part_locs=torch.full((p, 3), 0.5))
+    from parta2.model.point_head import PointTargets
+
+    t = PointTargets(labels=torch.ones(p, dtype=torch.int64), gt_boxes=truck.expand(p, 7).clone(),
+                     part_targets=torch.full((p, 3), 0.5))
+    preds = torch.randn(p, head.coder.num_channels, generator=torch.Generator().manual_seed(0),
+                        requires_grad=True)
+    head.loss(preds, pts, t).backward()
+    g = head.coder.split(preds.grad)
+    far = (coords[:, 0] - truck[0]).abs() > head.coder.search_range
+    assert 0 < int(far.sum()) < p
+    x_grad = g.x_logits.abs().sum(1) + g.x_res.abs().sum(1) + g.y_logits.abs().sum(1)
+    assert bool((x_grad[far] == 0).all()) and bool((x_grad[~far] > 0).all())
+    for part in (g.heading_logits.abs().sum(1), g.size_res.abs().sum(1), g.z_res.abs()):
+        assert bool((part > 0).all())  # every foreground point still trains heading, size, z
