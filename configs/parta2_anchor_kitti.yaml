@@ -63,7 +63,13 @@ model:
     rpn_box: 2.0          # lambda
     rpn_dir: 0.1          # beta inside L_box (effective 0.2)
 train:
-  optimizer: adam
+  # Paper §4.1 (Implementation details): "ADAM optimizer and a batch size 6 for 50 epochs",
+  # cosine annealing from lr 0.001. The paper is silent on weight decay; the official
+  # training (OpenPCDet PartA2.yaml, OPTIMIZER: adam_onecycle, WEIGHT_DECAY: 0.01) decays
+  # the weights decoupled from the gradient (AdamW), and so do we: the L2 form (adam) made
+  # stage II worse than its own proposals in this repo's runs (docs/engine.md).
+  optimizer: adamw
+  weight_decay: 0.01
   lr: 0.001
   schedule: cosine
   epochs: 50
