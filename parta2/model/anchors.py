@@ -2,8 +2,12 @@
 
 Each BEV cell of the stride-8 map carries, for every class, one anchor per
 rotation (0 and 90°) of that class's size, standing on ``bottom_z``. Cell
-centres are used (OpenPCDet ``align_center: True``): the anchor of cell
-(i, j) sits at ``x0 + (j + 0.5) * (x1 - x0) / W8``, ``y0 + (i + 0.5) * (y1 - y0) / H8``.
+centres are used (the paper's "each pixel on the bird-view feature map has one
+anchor"; OpenPCDet's ``align_center: True``): the anchor of cell (i, j) sits at
+``x0 + (j + 0.5) * (x1 - x0) / W8``, ``y0 + (i + 0.5) * (y1 - y0) / H8``. OpenPCDet's
+PartA2.yaml sets ``align_center: False`` instead, which spreads the W8 anchors of a row
+from ``x0`` to ``x1`` inclusive (stride ``(x1 - x0) / (W8 - 1)``): the grid stretched by
+half a cell outwards at both edges, exact only in the middle (docs/decisions.md).
 
 Layout, shared with the head's outputs: anchors are flattened in the order
 ``(y, x, a)`` with ``a`` running over (class, rotation), class-major:
