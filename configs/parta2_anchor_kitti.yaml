@@ -13,6 +13,7 @@ model:
   stage_one_only: false
   use_part_supervision: true
   backbone:
+    input_channels: 3                  # §3.1.1: the mean of the point coordinates in a voxel
     encoder_channels: [16, 32, 64, 64]
     decoder_channels: [64, 64, 32, 16]
     decoder_fusion: residual
@@ -37,12 +38,14 @@ model:
   point_head:
     focal_alpha: 0.25
     focal_gamma: 2.0
-    gt_extra_width: [0.2, 0.2, 0.2]
+    gt_extra_width: [0.0, 0.0, 0.0]      # §3.1.2: every point outside a GT box is negative
   anchor_head:
+    # §3.1.3: (l, w, h) 3.9 x 1.6 x 1.56 cars, 0.8 x 0.6 x 1.7 pedestrians, 1.7 x 0.6 x 1.7 cyclists
+    # (OpenPCDet: 0.8 x 0.6 x 1.73, 1.76 x 0.6 x 1.73); bottom at -1.78 m (paper silent)
     anchors:
       - {class_name: Car, size: [3.9, 1.6, 1.56], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.6, unmatched_threshold: 0.45}
-      - {class_name: Pedestrian, size: [0.8, 0.6, 1.73], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.5, unmatched_threshold: 0.35}
-      - {class_name: Cyclist, size: [1.76, 0.6, 1.73], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.5, unmatched_threshold: 0.35}
+      - {class_name: Pedestrian, size: [0.8, 0.6, 1.7], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.5, unmatched_threshold: 0.35}
+      - {class_name: Cyclist, size: [1.7, 0.6, 1.7], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.5, unmatched_threshold: 0.35}
     iou_type: axis_aligned
   proposal:
     train: {pre_max: 9000, post_max: 512, iou_threshold: 0.8}

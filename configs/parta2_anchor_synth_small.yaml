@@ -15,6 +15,7 @@ model:
   stage_one_only: false
   use_part_supervision: true
   backbone:
+    input_channels: 4                  # mean x, y, z + intensity (OpenPCDet; the paper: x, y, z)
     encoder_channels: [16, 32, 64, 64]
     decoder_channels: [64, 64, 32, 16]
     decoder_fusion: residual
@@ -29,7 +30,7 @@ model:
   point_head:
     focal_alpha: 0.25
     focal_gamma: 2.0
-    gt_extra_width: [0.2, 0.2, 0.2]
+    gt_extra_width: [0.2, 0.2, 0.2]      # OpenPCDet's ignore band (the paper: none)
   anchor_head:
     anchors:
       - {class_name: Car, size: [3.9, 1.6, 1.56], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.6, unmatched_threshold: 0.45}

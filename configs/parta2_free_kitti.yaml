@@ -13,6 +13,7 @@ model:
   stage_one_only: false
   use_part_supervision: true
   backbone:
+    input_channels: 3                  # §3.1.1: the mean of the point coordinates in a voxel
     encoder_channels: [16, 32, 64, 64]
     decoder_channels: [128, 128, 128, 128]
     decoder_fusion: concat
@@ -20,7 +21,7 @@ model:
     multiclass_seg: true                # the class of each point's proposal
     focal_alpha: 0.25
     focal_gamma: 2.0
-    gt_extra_width: [0.2, 0.2, 0.2]
+    gt_extra_width: [0.0, 0.0, 0.0]      # §3.1.2: every point outside a GT box is negative
   free_head:
     fc_channels: [256, 256]
     loc_scope: 3.0                      # S

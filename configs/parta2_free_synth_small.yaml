@@ -15,6 +15,7 @@ model:
   stage_one_only: false
   use_part_supervision: true
   backbone:
+    input_channels: 4                  # mean x, y, z + intensity (OpenPCDet; the paper: x, y, z)
     encoder_channels: [16, 32, 64, 64]
     decoder_channels: [128, 128, 128, 128]
     decoder_fusion: concat
@@ -22,7 +23,7 @@ model:
     multiclass_seg: true                # the class of each point's proposal
     focal_alpha: 0.25
     focal_gamma: 2.0
-    gt_extra_width: [0.2, 0.2, 0.2]
+    gt_extra_width: [0.2, 0.2, 0.2]      # OpenPCDet's ignore band (the paper: none)
   free_head:
     fc_channels: [256, 256]
     loc_scope: 3.0                      # S

@@ -179,6 +179,7 @@ class SparseUNet(nn.Module):
         assert cfg.decoder_channels is not None and cfg.decoder_fusion is not None
         d4, d3, d2, d1 = cfg.decoder_channels  # widths of up4, up3, up2, up1
         self.out_channels = d1
+        self.input_channels = int(cfg.input_channels)
         self.conv_input = subm(cfg.input_channels, e1, "subm1", norm)
         self.conv1 = subm(e1, e1, "subm1", norm)
         self.conv2 = nn.Sequential(down(e1, e2, "spconv2", norm), subm(e2, e2, "subm2", norm),
@@ -199,11 +200,14 @@ class SparseUNet(nn.Module):
                 spatial_shape: tuple[int, int, int], batch_size: int) -> UNetOutput:
         """
         Args:
-            voxel_features: (V, Cin) float.
+            voxel_features: (V, 4) float mean ``x, y, z, intensity``; the first
+                ``backbone.input_channels`` columns are used (3: coordinates only).
             voxel_coords: (V, 4) int ``(b, z, y, x)``.
             spatial_shape: (D, H, W) of the voxel grid (``Batch.spatial_shape``).
             batch_size: B.
         """
+        if voxel_features.shape[1] != self.input_channels:
+            voxel_features = voxel_features[:, : self.input_channels]
         x = sp.SparseTensor(voxel_features, voxel_coords.int(), list(sparse_grid_shape(spatial_shape)),
                             batch_size)
         x1 = self.conv1(self.conv_input(x))

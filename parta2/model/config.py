@@ -65,7 +65,8 @@ class BackboneConfig:
     """The sparse 3D UNet (paper §3.4 "Network details", Fig. 5).
 
     Attributes:
-        input_channels: per-voxel input features (mean x, y, z, intensity).
+        input_channels: per-voxel input features: 4 = mean x, y, z, intensity (OpenPCDet);
+            3 = mean x, y, z (the paper: "the mean values of point coordinates").
         encoder_channels: widths of the four encoder levels (stride 1, 2, 4, 8).
         decoder_channels: widths of the four up-sampling blocks, from the
             coarsest to the full-resolution one (``None``: variant default).
@@ -82,7 +83,7 @@ class BackboneConfig:
             message (nz of 40..55 voxels gives 2).
     """
 
-    input_channels: int = 4
+    input_channels: Literal[3, 4] = 3
     encoder_channels: tuple[int, int, int, int] = (16, 32, 64, 64)
     decoder_channels: tuple[int, int, int, int] | None = None
     decoder_fusion: Literal["residual", "concat"] | None = None
@@ -133,14 +134,17 @@ class PointHeadConfig:
             logit (``None``: variant default).
         focal_alpha / focal_gamma: focal loss of the segmentation (0.25, 2).
         gt_extra_width: (dx, dy, dz) metres added to the GT boxes; points in
-            the enlarged box but not in the box are ignored (0.2 m).
+            the enlarged box but not in the box are ignored by the segmentation loss.
+            Zero: the paper ("all points inside the ground-truth boxes are utilized as
+            positive points and others are considered as negative points"); OpenPCDet
+            ignores a 0.2 m band (the small synthetic configs do).
     """
 
     fc_channels: tuple[int, ...] = ()
     multiclass_seg: bool | None = None
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
-    gt_extra_width: tuple[float, float, float] = (0.2, 0.2, 0.2)
+    gt_extra_width: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass
