@@ -74,18 +74,43 @@ def cmd_prepare(args) -> int:
     return 0
 
 
+def _output_file(text: str, flag: str) -> Path:
+    """``Path(text)`` after checking it can be written as a file (its parent is created)."""
+    path = Path(text)
+    if path.is_dir():
+        raise Parta2Error(f"{flag} {path}: is a folder; give a file path such as "
+                          f"{path / 'metrics.json'}")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise Parta2Error(f"{flag} {path}: {parent} is a file, not a folder")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise Parta2Error(f"{flag} {path}: cannot create its folder ({exc.strerror})") from exc
+    return path
+
+
 def cmd_eval(args) -> int:
-    evaluate_folders = _need("parta2.eval.kitti", "evaluate_folders")
+    read_folders = _need("parta2.eval.kitti", "read_folders")
+    evaluate = _need("parta2.eval.kitti", "evaluate")
     format_table = _need("parta2.eval.kitti", "format_table")
     classes = _classes(args.classes) or ["Car", "Pedestrian", "Cyclist"]
-    result = evaluate_folders(
-        Path(args.gt), Path(args.det), split_file=Path(args.split) if args.split else None,
-        classes=classes,
-    )
+    json_path = _output_file(args.json, "--json") if args.json else None
+    inputs = read_folders(Path(args.gt), Path(args.det),
+                          split_file=Path(args.split) if args.split else None,
+                          missing_as_empty=args.missing_as_empty)
+    for msg in inputs.warning_messages(classes):  # (raises on an unknown class)
+        print(f"parta2 eval: warning: {msg}", file=sys.stderr)
+    result = evaluate(inputs.gt_annos, inputs.det_annos, classes)
+    print(inputs.describe(classes))
     print(format_table(result))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=2))
+    if json_path is not None:
+        try:
+            json_path.write_text(json.dumps({**inputs.summary(classes), **result}, indent=2))
+        except OSError as exc:
+            raise Parta2Error(f"--json {json_path}: cannot write ({exc.strerror})") from exc
     return 0
 
 
@@ -173,6 +198,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--split", default=None, help="ImageSets file of frame ids (default: every label)")
     s.add_argument("--classes", default=None, help="comma-separated (default Car,Pedestrian,Cyclist)")
     s.add_argument("--json", default=None, help="write the results as JSON here")
+    s.add_argument("--missing-as-empty", action="store_true",
+                   help="a frame without a result file has no detections (default: an error, "
+                        "as in the KITTI devkit)")
     s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("detect", help="run a checkpoint on .bin/.npy/.pcd files")

@@ -26,13 +26,15 @@ OpenPCDet's **l, h, w** order, ``location (N,3)``, ``rotation_y``, ``score``
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from parta2.data.kitti.io import KittiObject, read_label_arrays, read_split
-from parta2.errors import ConfigError, DataFormatError
+from parta2.errors import ConfigError, DataFormatError, Parta2Error
 from parta2.eval.kitti_match import (
     MAX_OCCLUSION,
     MAX_TRUNCATION,
@@ -53,11 +55,15 @@ __all__ = [
     "CLASS_NAMES",
     "DEFAULT_CLASSES",
     "DIFFICULTIES",
+    "KITTI_TYPES",
     "METRICS",
     "MIN_OVERLAPS",
+    "FolderInputs",
+    "MissingFilesError",
     "evaluate",
     "evaluate_folders",
     "format_table",
+    "read_folders",
 ]
 
 CLASS_NAMES = ("Car", "Pedestrian", "Cyclist", "Van", "Person_sitting", "Truck")
@@ -316,42 +322,247 @@ def _curves(gt, det, pg, pd, ov, delta_alpha, dc_ratio, cls, difficulty, thr):
     return max_to_the_right(prec), None if aos is None else max_to_the_right(aos)
 
 
-def evaluate_folders(gt_dir: str | Path, det_dir: str | Path, split_file: str | Path | None = None,
-                     classes: Sequence[str] = DEFAULT_CLASSES, **kwargs) -> dict:
-    """:func:`evaluate` on a KITTI label folder and a result folder.
+class MissingFilesError(Parta2Error, FileNotFoundError):
+    """Frames of the evaluated list have no label or result file (the message names them)."""
 
-    Args:
-        gt_dir: folder of ``NNNNNN.txt`` label files (15 or 16 fields per line).
-        det_dir: folder of result files (16 fields, score last); a missing file
-            means no detections for that frame.
-        split_file: ``ImageSets`` file of frame ids; default every ``*.txt`` in
-            ``gt_dir`` (sorted).
-        classes, **kwargs: passed to :func:`evaluate`.
 
-    Raises:
-        FileNotFoundError: a folder, the split file or a split frame's label is missing.
-        DataFormatError: ``"file:line: reason"`` for a malformed label/result line.
+KITTI_TYPES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc")
+"""The object types of KITTI's label files (with ``DontCare``); others draw a warning."""
+
+_SHOW = 5  # file names listed in a message
+
+
+@dataclass
+class FolderInputs:
+    """What :func:`read_folders` read: the frames to evaluate and how they were chosen.
+
+    Attributes:
+        ids: frame ids in evaluation order.
+        frames_from: ``"split FILE"`` or ``"every label file in DIR"``.
+        gt_annos, det_annos: per frame, ``(types, (n, 15) values)`` (``evaluate`` input).
+        missing: ids whose result file is absent, taken as no detections
+            (only with ``missing_as_empty``).
+        ignored: result file names (``*.txt``) that are no frame id, not read.
+        unknown_names: ``{type: (count, first file)}`` of the GT and detection
+            types that are neither a KITTI type nor DontCare.
+        missing_as_empty: the rule the folders were read with.
     """
-    gt_dir, det_dir = Path(gt_dir), Path(det_dir)
-    for d, what in ((gt_dir, "ground-truth label"), (det_dir, "detection result")):
-        if not d.is_dir():
-            raise FileNotFoundError(f"{what} folder not found: {d}")
-    if split_file is not None:
-        ids = read_split(split_file)
-    else:
+
+    ids: list[str]
+    frames_from: str
+    gt_annos: list
+    det_annos: list
+    missing: list[str] = field(default_factory=list)
+    ignored: list[str] = field(default_factory=list)
+    unknown_names: dict = field(default_factory=dict)
+    missing_as_empty: bool = False
+
+    def gt_count(self, cls: str) -> int:
+        """Number of GT objects of type ``cls`` (case-insensitive) in the evaluated frames."""
+        c = cls.lower()
+        return sum(sum(t.lower() == c for t in types) for types, _ in self.gt_annos)
+
+    def describe(self, classes: Sequence[str]) -> str:
+        """One line: which frames and classes are evaluated, what was skipped."""
+        line = (f"evaluated {len(self.ids)} frames (ids from {self.frames_from}), "
+                f"classes {', '.join(_canonical_classes(classes))}")
+        if self.missing:
+            line += (f"; {len(self.missing)} missing result files counted as no detections "
+                     "(--missing-as-empty)")
+        if self.ignored:
+            line += f"; {len(self.ignored)} result files of frames not in the list ignored"
+        return line
+
+    def summary(self, classes: Sequence[str]) -> dict:
+        """The same as JSON fields: ``frames, frames_from, classes, missing_as_empty,
+        missing_results (ids), ignored_results (count)``."""
+        return {"frames": len(self.ids), "frames_from": self.frames_from,
+                "classes": _canonical_classes(classes), "missing_as_empty": self.missing_as_empty,
+                "missing_results": list(self.missing), "ignored_results": len(self.ignored)}
+
+    def warning_messages(self, classes: Sequence[str]) -> list[str]:
+        """Messages about unknown type names and requested classes absent from the GT."""
+        out = [f"{n} object(s) of type {name!r} (first in {where}): not a KITTI type "
+               f"({', '.join(KITTI_TYPES)}) nor DontCare; they count for no class"
+               for name, (n, where) in self.unknown_names.items()]
+        for c in _canonical_classes(classes):
+            if not self.gt_count(c):
+                out.append(f"no {c} in the ground truth of the {len(self.ids)} evaluated frames: "
+                           f"its AP says nothing")
+        return out
+
+
+def _names(paths: Sequence[Path], n: int = _SHOW) -> str:
+    shown = ", ".join(p.name for p in paths[:n])
+    return shown + (f", ... ({len(paths) - n} more)" if len(paths) > n else "")
+
+
+def _folder(path: Path, what: str, flag: str) -> Path:
+    if not path.exists():
+        raise FileNotFoundError(f"{what} folder not found: {path} ({flag})")
+    if not path.is_dir():
+        raise DataFormatError(f"{flag} {path}: is a file, not a folder of {what} files")
+    return path
+
+
+def _frame_ids(gt_dir: Path, split_file: Path | None) -> tuple[list[str], str]:
+    """(ids, where they come from) of the split file, else of every label file."""
+    if split_file is None:
         ids = sorted(p.stem for p in gt_dir.glob("*.txt"))
         if not ids:
-            raise DataFormatError(f"{gt_dir}: no label files (*.txt)")
-    gt_annos, det_annos = [], []
-    empty = ([], np.zeros((0, 15)))
+            hint = (f"; did you mean {gt_dir / 'label_2'}?"
+                    if any((gt_dir / "label_2").glob("*.txt")) else "")
+            raise DataFormatError(f"{gt_dir}: no label files (*.txt){hint}")
+        return ids, f"every label file in {gt_dir}"
+    split_file = Path(split_file)
+    if not split_file.is_file():
+        guess = gt_dir.parent.parent / "ImageSets" / f"{split_file.name}.txt"
+        hint = (f"; --split takes an ImageSets file, e.g. {guess}" if guess.is_file()
+                and split_file.suffix != ".txt" else "")
+        if split_file.is_dir():
+            raise DataFormatError(f"--split {split_file}: is a folder, not a split file of "
+                                  f"frame ids{hint}")
+        raise FileNotFoundError(f"split file not found: {split_file}{hint}")
+    ids = read_split(split_file)
+    if not ids:
+        raise DataFormatError(f"{split_file}: the split names no frames")
+    seen: set[str] = set()
     for i in ids:
-        label = gt_dir / f"{i}.txt"
-        if not label.is_file():
-            raise FileNotFoundError(f"ground-truth label not found: {label}")
-        gt_annos.append(read_label_arrays(label))
+        if i in seen:
+            raise DataFormatError(f"{split_file}: frame id {i} appears more than once "
+                                  "(it would be evaluated twice)")
+        seen.add(i)
+    return ids, f"split {split_file}"
+
+
+def _check_results(det_dir: Path, ids: list[str], from_split: bool,
+                   missing_as_empty: bool) -> tuple[list[str], list[str]]:
+    """(missing ids, ignored result file names) of ``det_dir`` for ``ids``; raises on the
+    empty folder, names matching no id, and (unless ``missing_as_empty``) missing files."""
+    stems = {p.stem for p in det_dir.glob("*.txt") if p.is_file()}
+    if not stems:
+        sub = det_dir / "data"
+        hint = (f"; did you mean {sub} (where parta2 evaluate writes them)?"
+                if any(sub.glob("*.txt")) else "")
+        raise DataFormatError(f"{det_dir}: no result files (*.txt){hint}")
+    wanted = set(ids)
+    missing = [i for i in ids if i not in stems]
+    ignored = sorted(s + ".txt" for s in stems - wanted)
+    if len(missing) == len(ids):
+        example = min(stems)
+        hint = ""
+        if example.isdigit() and ids[0].isdigit() and any(
+                int(s) == int(i) for s in stems if s.isdigit() for i in ids[:50]):
+            hint = (f"; the ids look unpadded: KITTI names are {len(ids[0])}-digit ids "
+                    f"such as {ids[0]}.txt")
+        raise DataFormatError(
+            f"{det_dir}: no result file name matches a frame id, e.g. result {example}.txt "
+            f"but frame id {ids[0]}{hint}")
+    if missing and not missing_as_empty:
+        files = [det_dir / f"{i}.txt" for i in missing]
+        msg = (f"{len(missing)} of {len(ids)} frames have no result file in {det_dir}: "
+               f"{_names(files)}")
+        if not from_split:
+            msg += (f"; the frames are every label file of --gt ({len(ids)}): if the results "
+                    "cover a subset (a split), use --split ImageSets/<split>.txt")
+        if ignored:
+            msg += f"; {len(ignored)} result files match no frame id, e.g. {ignored[0]}"
+        msg += ("; a missing result file is an error (as in the KITTI devkit), "
+                "--missing-as-empty counts it as a frame without detections")
+        raise MissingFilesError(msg)
+    return missing, ignored
+
+
+def _read_gt(label: Path):
+    types, values = read_label_arrays(label)
+    scored = ~np.isnan(values[:, 14])
+    if scored.any():
+        row = int(np.flatnonzero(scored)[0])
+        lines = [n for n, b in enumerate(label.read_bytes().splitlines(), 1) if b.split()]
+        raise DataFormatError(
+            f"{label}:{lines[row]}: 16 fields (a score): a result file given as ground truth "
+            "(--gt takes label files of 15 fields; are --gt and --det swapped?)")
+    return types, values
+
+
+def _note_unknown(unknown: dict, types: list[str], where: Path) -> None:
+    for t in types:
+        if t.lower() not in _KNOWN_TYPES:
+            n, first = unknown.get(t, (0, where))
+            unknown[t] = (n + 1, first)
+
+
+_KNOWN_TYPES = {t.lower() for t in KITTI_TYPES} | {"dontcare"}
+
+
+def read_folders(gt_dir: str | Path, det_dir: str | Path, split_file: str | Path | None = None,
+                 *, missing_as_empty: bool = False) -> FolderInputs:
+    """Read a KITTI label folder and a result folder for :func:`evaluate`.
+
+    The frames are the ids of ``split_file``, else every ``*.txt`` of ``gt_dir``
+    (sorted). Every frame needs a label file, and a result file unless
+    ``missing_as_empty`` (then a missing one means no detections); result files
+    of other frames are ignored (counted in ``FolderInputs.ignored``).
+
+    Raises:
+        FileNotFoundError: a folder is missing; :class:`MissingFilesError` (a
+            FileNotFoundError) names the frames without a label or result file.
+        DataFormatError: a folder that is a file, an empty result folder, result
+            names matching no frame id, an empty split or one naming a frame twice,
+            a label file with a score column, ``"file:line: reason"`` for a
+            malformed line.
+    """
+    gt_dir = _folder(Path(gt_dir), "ground-truth label", "--gt")
+    det_dir = _folder(Path(det_dir), "detection result", "--det")
+    if gt_dir.resolve() == det_dir.resolve():
+        raise DataFormatError(f"--gt and --det are the same folder: {gt_dir}")
+    ids, frames_from = _frame_ids(gt_dir, split_file)
+    labels = [gt_dir / f"{i}.txt" for i in ids]
+    no_label = [p for p in labels if not p.is_file()]
+    if no_label:
+        raise MissingFilesError(f"{len(no_label)} of {len(ids)} frames of the {frames_from} "
+                                f"have no label file in {gt_dir}: {_names(no_label)}")
+    missing, ignored = _check_results(det_dir, ids, split_file is not None, missing_as_empty)
+    absent = set(missing)
+    gt_annos, det_annos, unknown = [], [], {}
+    empty = ([], np.zeros((0, 15)))
+    for i, label in zip(ids, labels):
+        gt_annos.append(_read_gt(label))
+        _note_unknown(unknown, gt_annos[-1][0], label)
+        if i in absent:
+            det_annos.append(empty)
+            continue
         res = det_dir / f"{i}.txt"
-        det_annos.append(read_label_arrays(res, with_score=True) if res.is_file() else empty)
-    return evaluate(gt_annos, det_annos, classes, **kwargs)
+        det_annos.append(read_label_arrays(res, with_score=True))
+        _note_unknown(unknown, det_annos[-1][0], res)
+    return FolderInputs(ids, frames_from, gt_annos, det_annos, missing, ignored, unknown,
+                        missing_as_empty)
+
+
+def evaluate_folders(gt_dir: str | Path, det_dir: str | Path, split_file: str | Path | None = None,
+                     classes: Sequence[str] = DEFAULT_CLASSES, *, missing_as_empty: bool = False,
+                     **kwargs) -> dict:
+    """:func:`evaluate` on a KITTI label folder and a result folder (:func:`read_folders`).
+
+    Args:
+        gt_dir: folder of ``NNNNNN.txt`` label files (15 fields per line).
+        det_dir: folder of result files (16 fields, score last), one per frame.
+        split_file: ``ImageSets`` file of frame ids; default every ``*.txt`` in
+            ``gt_dir`` (sorted).
+        missing_as_empty: a missing result file means no detections for that
+            frame (default: it is an error, as in the KITTI devkit).
+        classes, **kwargs: passed to :func:`evaluate`.
+
+    Unknown type names and requested classes without GT are reported with
+    :func:`warnings.warn` (once per name).
+
+    Raises:
+        as :func:`read_folders`.
+    """
+    inputs = read_folders(gt_dir, det_dir, split_file, missing_as_empty=missing_as_empty)
+    for msg in inputs.warning_messages(classes):
+        warnings.warn(msg, stacklevel=2)
+    return evaluate(inputs.gt_annos, inputs.det_annos, classes, **kwargs)
 
 
 def _fmt_row(values, digits: int) -> str:

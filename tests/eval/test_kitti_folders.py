@@ -18,22 +18,23 @@ TOL = 1e-4
 
 @pytest.fixture
 def folders(tmp_path, ref):
-    """D41 written as label_2/ and results/ (frame 40 has no result file)."""
+    """D41 written as label_2/ and results/ (frame 40's result file is empty)."""
     gts, dets = ref.d41()
     gt_dir, det_dir = tmp_path / "label_2", tmp_path / "results"
     for i, (g, d) in enumerate(zip(gts, dets)):
         write_label(gt_dir / f"{i:06d}.txt", g)
-        if i < 40:
-            write_label(det_dir / f"{i:06d}.txt", d)
+        write_label(det_dir / f"{i:06d}.txt", d if i < 40 else [])
     return gt_dir, det_dir, gts, dets
 
 
 def test_folders_equal_in_memory(folders):
     gt_dir, det_dir, gts, dets = folders
     result = evaluate_folders(gt_dir, det_dir)
-    dets[40] = []  # missing result file = no detections
+    dets[40] = []  # empty result file = no detections
     assert result == evaluate(gts, dets)
     assert result["Car"]["AP_R40"]["3d"] == pytest.approx([97.5] * 3, abs=TOL)
+    (det_dir / "000040.txt").unlink()  # missing = no detections, when asked for
+    assert evaluate_folders(gt_dir, det_dir, missing_as_empty=True) == result
 
 
 def test_split_file_selects_frames(folders, tmp_path):
