@@ -40,13 +40,14 @@ from tqdm import tqdm
 
 from parta2.data.kitti.frame import detections_to_kitti
 from parta2.engine.build import default_components, model_from_checkpoint
-from parta2.errors import ConfigError
+from parta2.errors import ConfigError, DataFormatError
 from parta2.eval.recall import PartErrorAccumulator, RecallAccumulator
 from parta2.structures import Detections
 
 __all__ = [
     "evaluate_model",
     "evaluate_checkpoint",
+    "check_split_inputs",
     "flatten_metrics",
     "metric_names",
     "select_metric",
@@ -198,11 +199,49 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, split: st
     Returns:
         the metrics.json content (also written to ``out_dir``).
     """
+    check_split_inputs(data_root, split, out_dir)
     model, cfg = model_from_checkpoint(checkpoint, device=device)
     comps = default_components()
     dataset = comps.build_dataset(cfg, Path(data_root), split, False)
     return evaluate_model(model, cfg, dataset, out_dir=out_dir, make_loader=comps.make_loader,
                           batch_size=cfg.train.batch_size, num_workers=cfg.train.num_workers)
+
+
+def check_split_inputs(data_root: str | Path, split: str, out_dir: str | Path | None = None,
+                       ) -> list[str]:
+    """The ids of ``split`` after checking, before any model runs, that it names frames
+    and that every frame has its files: ``velodyne/ID.bin``, ``calib/ID.txt`` and, when
+    the split has a ``label_2`` folder, ``label_2/ID.txt`` (``skip_bad_frames`` skips
+    malformed frames, not missing ones). ``out_dir`` must not be a file.
+
+    Raises:
+        DataFormatError: no split file, an empty split, ``out_dir`` a file.
+        MissingFilesError: the frames without their files (the first few named).
+    """
+    from parta2.data.kitti.frame import split_dir_and_ids
+    from parta2.eval.kitti import MissingFilesError
+
+    root = Path(data_root)
+    data_dir, ids = split_dir_and_ids(root, split)
+    if not ids:
+        raise DataFormatError(f"{root / 'ImageSets' / f'{split}.txt'}: split {split!r} names "
+                              "no frames")
+    if out_dir is not None:
+        for p in (Path(out_dir), Path(out_dir) / "data"):
+            if p.exists() and not p.is_dir():
+                raise DataFormatError(f"--out {out_dir}: {p} is a file, not a folder")
+    kinds = [("velodyne", ".bin"), ("calib", ".txt")]
+    if (data_dir / "label_2").is_dir():
+        kinds.append(("label_2", ".txt"))
+    missing = [data_dir / sub / f"{i}{ext}" for i in ids for sub, ext in kinds
+               if not (data_dir / sub / f"{i}{ext}").is_file()]
+    if missing:
+        frames = {p.stem for p in missing}
+        shown = ", ".join(str(p) for p in missing[:3])
+        more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+        raise MissingFilesError(f"split {split!r}: {len(frames)} of {len(ids)} frames lack "
+                                f"their files: {shown}{more}")
+    return ids
 
 
 def _add_stage_one(recall: dict, part: dict, frame, det: Detections) -> None:

@@ -388,7 +388,7 @@ class FolderInputs:
         for c in _canonical_classes(classes):
             if not self.gt_count(c):
                 out.append(f"no {c} in the ground truth of the {len(self.ids)} evaluated frames: "
-                           f"its AP says nothing")
+                           f"its AP is 0 whatever the detections")
         return out
 
 
