@@ -274,3 +274,23 @@ def test_evaluate_out_that_is_a_file(layout, tmp_path, capsys):
     (tmp_path / "out").write_text("x")
     rc, err = _evaluate(capsys, layout, "val", tmp_path / "out")
     assert rc == 1 and "is a file, not a folder" in err
+
+
+def test_evaluate_with_no_frame_read_is_an_error(layout, tmp_path, capsys, monkeypatch):
+    import parta2.cli.evaluate as cli_evaluate
+
+    def stub(result):
+        def fake(checkpoint, data, split, out, device=None):
+            return result
+        return fake
+
+    monkeypatch.setattr(cli_evaluate, "evaluate_checkpoint",
+                        stub({"num_frames": 0, "kitti": None, "seconds_per_frame": None}))
+    rc, err = _evaluate(capsys, layout, "val", tmp_path / "out")
+    assert rc == 1 and "every frame was skipped as bad" in err
+    monkeypatch.setattr(cli_evaluate, "evaluate_checkpoint",
+                        stub({"num_frames": 2, "kitti": None, "seconds_per_frame": 0.1}))
+    assert main(["evaluate", "--checkpoint", "c.pt", "--data", str(layout), "--split", "test",
+                 "--out", str(tmp_path / "out")]) == 0
+    assert "split 'test' has no labels: result files written, no KITTI metric" in \
+        capsys.readouterr().out

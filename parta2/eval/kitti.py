@@ -451,8 +451,8 @@ def _check_results(det_dir: Path, ids: list[str], from_split: bool,
     if len(missing) == len(ids):
         example = min(stems)
         hint = ""
-        if example.isdigit() and ids[0].isdigit() and any(
-                int(s) == int(i) for s in stems if s.isdigit() for i in ids[:50]):
+        numbers = {int(i) for i in ids if i.isdigit()}
+        if any(s.isdigit() and int(s) in numbers for s in stems):
             hint = (f"; the ids look unpadded: KITTI names are {len(ids[0])}-digit ids "
                     f"such as {ids[0]}.txt")
         raise DataFormatError(
