@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 import types
 import typing
 from pathlib import Path
@@ -32,7 +33,69 @@ __all__ = [
     "parse_override",
     "load_yaml",
     "save_yaml",
+    "yaml_load",
 ]
+
+# --------------------------------------------------------------------------- YAML reading
+
+_FLOAT_TAG = "tag:yaml.org,2002:float"
+# The numbers people write. PyYAML implements YAML 1.1, whose floats need a dot and a signed
+# exponent, so ``1e-3``, ``1E5``, ``-.5`` and ``1.5e3`` would be strings; YAML 1.2 (and Python)
+# read them as floats. Plain integers (``1_000`` included, as YAML 1.1) stay integers; YAML 1.1's
+# sexagesimal floats (``1:30.0``) are not numbers here.
+_FLOAT_RE = re.compile(
+    r"""^(?:[-+]?[0-9][0-9_]*\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?\.[0-9][0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?[0-9][0-9_]*[eE][-+]?[0-9]+
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$""",
+    re.X,
+)
+
+
+class DuplicateKeyError(yaml.YAMLError):
+    """A YAML mapping gives the same key twice (``line``: 1-based, of the second one)."""
+
+    def __init__(self, key: Any, line: int, first_line: int) -> None:
+        super().__init__(f"duplicate key {key!r} on line {line} (first given on line {first_line})")
+        self.key, self.line, self.first_line = key, line, first_line
+
+
+class _Loader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that reads YAML 1.2 floats and refuses duplicate mapping keys."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[Any, int] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue  # "<<: *base" keys may be overridden: that is what merging is for
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    first = seen.get(key)
+                except TypeError:  # unhashable: SafeConstructor raises its own error
+                    continue
+                line = key_node.start_mark.line + 1
+                if first is not None:
+                    raise DuplicateKeyError(key, line, first)
+                seen[key] = line
+        return super().construct_mapping(node, deep)
+
+
+_Loader.yaml_implicit_resolvers = {
+    ch: [(tag, rx) for tag, rx in resolvers if tag != _FLOAT_TAG]
+    for ch, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_Loader.add_implicit_resolver(_FLOAT_TAG, _FLOAT_RE, list("-+0123456789."))
+
+
+def yaml_load(text: str) -> Any:
+    """``yaml.safe_load`` with YAML 1.2 floats (``1e-3``) and duplicate keys refused.
+
+    Raises:
+        yaml.YAMLError: invalid YAML; :class:`DuplicateKeyError` for a repeated key.
+    """
+    return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
 
 
 def _type_name(tp: Any) -> str:
@@ -180,7 +243,8 @@ def to_dict(obj: Any) -> Any:
 def parse_override(text: str) -> tuple[list[str], Any]:
     """``"model.roi_head.pool_size=[7,7,7]"`` -> (["model", "roi_head", "pool_size"], [7, 7, 7]).
 
-    The value is parsed as YAML, so numbers, booleans, lists and ``null`` work.
+    The value is parsed as YAML (:func:`yaml_load`), so numbers (``1e-3`` too),
+    booleans, lists and ``null`` work.
     """
     if "=" not in text:
         raise ConfigError(f"--set {text!r}: expected key=value")
@@ -189,7 +253,9 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if not key or any(not part for part in key.split(".")):
         raise ConfigError(f"--set {text!r}: empty key")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = yaml_load(raw) if raw.strip() else ""
+    except DuplicateKeyError as exc:
+        raise ConfigError(f"--set {text!r}: duplicate key {exc.key!r} in the value") from exc
     except yaml.YAMLError as exc:
         raise ConfigError(f"--set {text!r}: value is not valid YAML ({exc})") from exc
     return key.split("."), value
@@ -217,16 +283,37 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
 
 
 def load_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping; errors name the file."""
+    """Read a YAML mapping (:func:`yaml_load`); errors name the file.
+
+    Raises:
+        ConfigError: no such file, unreadable, not UTF-8, invalid YAML, a
+            duplicate key (named with its line), empty, or not a mapping.
+    """
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"config file {path} is a directory")
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text())
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror or exc}") from exc
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError(f"{path}:{line}: config file is not UTF-8 text") from None
+    try:
+        data = yaml_load(text)
+    except DuplicateKeyError as exc:
+        raise ConfigError(f"{path}:{exc.line}: duplicate key {exc.key!r} "
+                          f"(first given on line {exc.first_line})") from exc
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: invalid YAML ({exc})") from exc
+        detail = " ".join(str(exc).split())
+        raise ConfigError(f"{path}: invalid YAML ({detail})") from exc
     if data is None:
-        return {}
+        raise ConfigError(f"config file {path} is empty (it holds no settings; "
+                          "configs/ has complete ones)")
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     return data

@@ -5,26 +5,41 @@ Each subcommand is a small function that imports what it needs lazily (so
 ``parta2 --help`` is instant) and calls library functions with plain
 arguments; the longer ones live in a module of this package each
 (``cli.train``, ``cli.evaluate``, ``cli.detect``, ``cli.viz``, ``cli.ablate``).
-User-facing errors (:class:`~parta2.errors.Parta2Error`, bad files) print one
-line and exit 1; a subcommand that is not built yet says so and exits 2.
+User-facing errors print one line, ``parta2 CMD: error: MESSAGE``, and no
+traceback: :class:`~parta2.errors.Parta2Error` (exit 1; :class:`UsageError`,
+arguments that contradict each other or name the wrong kind of thing, exit 2
+like argparse's own errors) and any ``OSError`` (a missing, unreadable or
+unwritable path: the message names it; exit 1). A subcommand that is not built
+yet says so and exits 2. Anything else is a bug and keeps its traceback.
+``parta2 --debug CMD ...`` (or ``PARTA2_DEBUG=1``) prints the traceback of a
+user error too. Open progress bars are closed before the line is printed, so
+that it does not end up glued onto a bar.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import traceback
 from pathlib import Path
 
 from parta2.errors import Parta2Error
 from parta2.version import __version__
 
 EXIT_ERROR = 1
+EXIT_USAGE = 2
 EXIT_NOT_BUILT = 2
 
 
 class NotBuiltError(Exception):
     """A subcommand whose implementation has not landed yet."""
+
+
+class UsageError(Parta2Error):
+    """Command-line arguments that contradict each other or name the wrong kind of thing
+    (``--out`` an existing file, ...): printed like :class:`Parta2Error`, exit 2."""
 
 
 def _need(module: str, name: str):
@@ -128,6 +143,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Part-A2 net LiDAR 3D object detection (KITTI format), CPU and CUDA.",
     )
     p.add_argument("--version", action="version", version=f"parta2 {__version__}")
+    p.add_argument("--debug", action="store_true",
+                   help="show the traceback of an error too (also PARTA2_DEBUG=1)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     s = sub.add_parser("synth", help="simulate a 64-beam LiDAR world as a KITTI-format dataset")
@@ -212,7 +229,39 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="demo_out")
     s.add_argument("--fast", action="store_true", help="a much smaller run (smoke test)")
     s.set_defaults(func=cmd_demo)
+    for s in sub.choices.values():  # also after the command: parta2 detect ... --debug
+        s.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help=argparse.SUPPRESS)
     return p
+
+
+def user_error_message(exc: BaseException) -> str | None:
+    """The one-line message of a user's error, or None for a bug (keeps its traceback).
+
+    :class:`Parta2Error`: its message. ``OSError`` (a path that is missing, a folder where
+    a file is expected, not writable, ...): ``"<reason>: <path>"`` when it names the path.
+    """
+    if isinstance(exc, Parta2Error):
+        return str(exc) or type(exc).__name__
+    if isinstance(exc, OSError):
+        if exc.filename is not None:
+            reason = exc.strerror or type(exc).__name__
+            where = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "")
+            return f"{reason}: {where}"
+        return str(exc) or type(exc).__name__
+    return None
+
+
+def _close_progress_bars() -> None:
+    """Close live tqdm bars (an error line printed after one would be glued onto it)."""
+    tqdm_mod = sys.modules.get("tqdm")
+    bars = getattr(getattr(tqdm_mod, "tqdm", None), "_instances", None)
+    for bar in list(bars or ()):
+        try:
+            bar.close()
+        except Exception:  # noqa: BLE001 - best effort: never hide the error being reported
+            pass
+    sys.stdout.flush()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -221,17 +270,27 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_ERROR
+    debug = bool(getattr(args, "debug", False)) or os.environ.get("PARTA2_DEBUG", "") not in (
+        "", "0")
     try:
         return int(args.func(args) or 0)
     except NotBuiltError as exc:
+        _close_progress_bars()
         print(f"parta2 {args.command}: not built yet ({exc})", file=sys.stderr)
         return EXIT_NOT_BUILT
-    except (Parta2Error, FileNotFoundError) as exc:
-        print(f"parta2 {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
     except KeyboardInterrupt:
+        _close_progress_bars()
         print(f"parta2 {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        message = user_error_message(exc)
+        _close_progress_bars()
+        if message is None:
+            raise  # a bug in parta2: the traceback is what a report needs
+        if debug:
+            traceback.print_exc()
+        print(f"parta2 {args.command}: error: {message}", file=sys.stderr)
+        return EXIT_USAGE if isinstance(exc, UsageError) else EXIT_ERROR
 
 
 if __name__ == "__main__":

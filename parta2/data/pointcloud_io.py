@@ -4,8 +4,9 @@
 LiDAR frame (DESIGN.md §2) whatever the format:
 
 * ``.bin``: KITTI velodyne (``parta2.data.kitti.read_velodyne``).
-* ``.npy``: an (N, C) real array, C >= 3: columns x, y, z[, intensity, ...];
-  without a 4th column the intensity is 0; columns past the 4th are ignored.
+* ``.npy``: an (N, C) real (integer or floating) array, C >= 3: columns x, y,
+  z[, intensity, ...]; without a 4th column the intensity is 0; columns past
+  the 4th are ignored. Complex, boolean, object and structured arrays are refused.
 * ``.pcd``: the Point Cloud Library format, ``DATA ascii``, ``binary`` or
   ``binary_compressed`` (LZF), any field layout: ``x y z`` are required; the
   intensity is the field named ``intensity`` (or ``i``, ``reflectance``,
@@ -20,6 +21,7 @@ rescaled by the caller to match a KITTI-trained model.
 
 from __future__ import annotations
 
+import errno
 import warnings
 from pathlib import Path
 
@@ -27,13 +29,30 @@ import numpy as np
 
 from parta2.errors import DataFormatError
 
-__all__ = ["read_points", "read_pcd", "write_pcd", "lzf_decompress", "SUPPORTED_SUFFIXES"]
+__all__ = ["read_points", "check_point_array", "read_pcd", "write_pcd", "lzf_decompress", "SUPPORTED_SUFFIXES"]
 
 SUPPORTED_SUFFIXES = (".bin", ".npy", ".pcd")
 _INTENSITY_NAMES = ("intensity", "i", "reflectance", "remission")
 _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "i1", ("I", 2): "<i2",
               ("I", 4): "<i4", ("I", 8): "<i8", ("U", 1): "u1", ("U", 2): "<u2",
               ("U", 4): "<u4", ("U", 8): "<u8"}
+
+
+def check_point_array(arr: np.ndarray, where: str) -> None:
+    """Refuse what is not an (N, C>=3) array of real numbers (``x, y, z[, intensity, ...]``).
+
+    Complex (the imaginary part would be dropped silently), boolean, string, object and
+    structured arrays, and any other shape, raise :class:`DataFormatError` naming ``where``.
+    """
+    kind = arr.dtype.kind
+    if arr.dtype.names is not None or kind not in "fiu":
+        what = {"c": "complex", "b": "boolean", "U": "string", "S": "bytes", "O": "object",
+                "V": "structured", "M": "datetime", "m": "timedelta"}.get(kind, str(arr.dtype))
+        raise DataFormatError(f"{where}: expected an array of real numbers (x, y, z[, intensity]),"
+                              f" got {what} values ({arr.dtype})")
+    if arr.ndim != 2 or arr.shape[1] < 3:
+        raise DataFormatError(f"{where}: expected an (N, C>=3) array (x, y, z[, intensity] per "
+                              f"row), got shape {tuple(arr.shape)}")
 
 
 def _finite_rows(points: np.ndarray, path: Path, warn: bool) -> np.ndarray:
@@ -56,7 +75,7 @@ def read_points(path: str | Path) -> np.ndarray:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no such point-cloud file: {path}")
+        raise FileNotFoundError(errno.ENOENT, "no such point-cloud file", str(path))
     suffix = path.suffix.lower()
     if suffix == ".bin":
         from parta2.data.kitti import read_velodyne
@@ -70,9 +89,7 @@ def read_points(path: str | Path) -> np.ndarray:
             arr = np.load(path, allow_pickle=False)
         except (ValueError, OSError) as exc:
             raise DataFormatError(f"{path}: not a readable .npy array ({exc})") from exc
-        if arr.ndim != 2 or arr.shape[1] < 3 or not np.issubdtype(arr.dtype, np.number):
-            raise DataFormatError(f"{path}: expected an (N, C>=3) numeric array, got "
-                                  f"{arr.dtype} {arr.shape}")
+        check_point_array(arr, str(path))
         pts = np.zeros((arr.shape[0], 4), np.float32)
         pts[:, : min(4, arr.shape[1])] = arr[:, :4]
         return _finite_rows(pts, path, warn=True)

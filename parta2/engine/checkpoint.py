@@ -34,6 +34,7 @@ import os
 import random
 import shutil
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -225,12 +226,16 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings(record=True) as caught:  # torch's pickle-protocol notes
+            warnings.simplefilter("always")
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises RuntimeError/UnpicklingError/EOFError/...
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CheckpointError(
-            f"{path}: cannot read the checkpoint (truncated or corrupt file?): {first}"
+            f"{path}: not a readable parta2 checkpoint (truncated, corrupt or another kind of "
+            f"file): {_load_failure(exc)}"
         ) from exc
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a parta2 checkpoint")
     missing = [k for k in _REQUIRED_KEYS if k not in ckpt]
@@ -244,6 +249,24 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if "digest" in ckpt and ckpt["digest"] != payload_digest(ckpt):
         raise CheckpointError(f"{path}: checkpoint is corrupt (content digest mismatch)")
     return ckpt
+
+
+def _load_failure(exc: BaseException) -> str:
+    """The reason in a ``torch.load`` error, without torch's advice to load unsafely.
+
+    torch suggests re-running with ``weights_only=False`` (arbitrary code execution) or
+    allow-listing globals; parta2 checkpoints never need either, so neither is passed on.
+    """
+    text = " ".join(str(exc).split())
+    if "WeightsUnpickler error:" in text:  # not a pickle of tensors and plain data
+        text = text.split("WeightsUnpickler error:", 1)[1].strip()
+        text = text.split(". ", 1)[0].split(" Check the documentation", 1)[0].rstrip(".")
+        return f"the safe loader refuses its content ({text or type(exc).__name__})"
+    if isinstance(exc, EOFError):
+        return "unexpected end of file"
+    if "weights_only" in text or not text:
+        return type(exc).__name__
+    return text.split(". ", 1)[0].rstrip(".")
 
 
 def load_model_state(model: nn.Module, ckpt: dict, source: str | Path = "checkpoint") -> None:

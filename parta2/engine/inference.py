@@ -18,6 +18,7 @@ crops; without one every point in range is used), range crop, voxelisation
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +28,14 @@ from torch import nn
 
 from parta2.engine.build import model_from_checkpoint
 from parta2.engine.config import Config
-from parta2.errors import DataFormatError
 from parta2.structures import Detections, Frame
 
-__all__ = ["Detector", "detections_to_json"]
+__all__ = ["Detector", "DetectWarning", "detections_to_json"]
+
+
+class DetectWarning(UserWarning):
+    """Something about a point cloud given to :class:`Detector` the caller should know:
+    dropped NaN/inf rows, or why there are 0 detections (no point left to look at)."""
 
 
 class Detector:
@@ -54,22 +59,59 @@ class Detector:
 
     def prepare(self, points, calib=None, image_size: tuple[int, int] | None = None,
                 frame_id: str = "") -> Frame:
-        """The cropped test :class:`Frame` of a raw point cloud (what :meth:`detect` feeds)."""
+        """The cropped test :class:`Frame` of a raw point cloud (what :meth:`detect` feeds).
+
+        Rows with a NaN/inf value are dropped with a :class:`DetectWarning` giving the count;
+        a cloud left with no point in range warns why (see :meth:`detect`).
+
+        Raises:
+            DataFormatError: not an (N, C>=3) array of real numbers (complex, boolean,
+                object arrays are refused).
+        """
+        frame, _ = self._prepare(points, calib, image_size, frame_id, stacklevel=3)
+        return frame
+
+    def _prepare(self, points, calib, image_size, frame_id: str,
+                 stacklevel: int) -> tuple[Frame, str | None]:
+        """``(frame, why)``: ``why`` says why no point is left (None when some are)."""
         from parta2.data.kitti import DEFAULT_IMAGE_SIZE
         from parta2.data.pipeline import crop_frame, fov_mask
+        from parta2.data.pointcloud_io import check_point_array
 
+        where = frame_id or "detect"
         pts = points.detach().cpu().numpy() if isinstance(points, torch.Tensor) else np.asarray(points)
-        if pts.ndim != 2 or pts.shape[1] < 3:
-            raise DataFormatError(f"detect: points must be (N, 4) x, y, z, intensity; got "
-                                  f"{pts.shape}")
-        cloud = np.zeros((pts.shape[0], 4), np.float32)
-        cloud[:, : min(4, pts.shape[1])] = pts[:, :4]
-        cloud = cloud[np.isfinite(cloud).all(axis=1)]
+        check_point_array(pts, f"{where}: points")
+        n_in = pts.shape[0]
+        cloud = np.zeros((n_in, 4), np.float32)
+        with np.errstate(over="ignore"):  # float64 beyond float32's range becomes inf: dropped
+            cloud[:, : min(4, pts.shape[1])] = pts[:, :4]
+        finite = np.isfinite(cloud).all(axis=1)
+        n_bad = int(n_in - finite.sum())
+        if n_bad:
+            warnings.warn(f"{where}: dropped {n_bad} of {n_in} points with NaN/inf values",
+                          DetectWarning, stacklevel=stacklevel)
+            cloud = cloud[finite]
         size = tuple(image_size) if image_size is not None else tuple(DEFAULT_IMAGE_SIZE)
         frame = Frame(frame_id=frame_id, points=cloud, calib=calib, image_size=size)
-        if calib is not None and self.cfg.data.fov_crop and len(cloud):
+        fov = calib is not None and self.cfg.data.fov_crop and len(cloud)
+        if fov:
             frame = dataclasses.replace(frame, points=cloud[fov_mask(cloud, calib, size)])
-        return crop_frame(frame, self.cfg.data, training=False)
+        n_fov = len(frame.points)
+        frame = crop_frame(frame, self.cfg.data, training=False)
+        why = None
+        if len(frame.points) == 0:
+            if n_in == 0:
+                why = "the point cloud is empty"
+            elif not len(cloud):
+                why = f"all {n_in} points have NaN/inf values"
+            elif fov and n_fov == 0:
+                why = (f"none of the {len(cloud)} points is inside the camera's field of view "
+                       "(the config's fov_crop, with the given calibration)")
+            else:
+                rng = [float(v) for v in self.cfg.data.point_cloud_range]
+                why = (f"none of the {n_fov} points is inside the model's point_cloud_range "
+                       f"{rng} (x, y, z min then max, LiDAR frame, metres)")
+        return frame, why
 
     @torch.no_grad()
     def detect(self, points, calib=None, image_size: tuple[int, int] | None = None,
@@ -77,19 +119,27 @@ class Detector:
         """Detections of one point cloud.
 
         Args:
-            points: (N, 4) ``x, y, z, intensity`` (numpy or torch; (N, 3) gets
-                intensity 0), LiDAR frame. Non-finite rows are dropped.
+            points: (N, C>=3) real array, columns ``x, y, z, intensity`` (numpy or
+                torch; (N, 3) gets intensity 0, columns past the 4th are ignored),
+                LiDAR frame. Rows with a NaN/inf value are dropped with a
+                :class:`DetectWarning` giving the count.
             calib: optional KITTI ``Calibration``: enables the camera-FOV crop
                 of the config (as in training on KITTI).
             image_size: ``(height, width)`` for that crop (default 375 x 1242).
         Returns:
             ``Detections`` on the CPU (LiDAR boxes, scores, labels, class names,
-            stage-I point outputs); empty if no point falls in the range.
+            stage-I point outputs); empty if no point is left — an empty cloud,
+            every point NaN/inf, none in the camera FOV or in ``point_cloud_range``
+            — and then a :class:`DetectWarning` says which.
+        Raises:
+            DataFormatError: not an (N, C>=3) array of real numbers.
         """
         from parta2.data.pipeline import collate
 
-        frame = self.prepare(points, calib, image_size, frame_id)
+        frame, why = self._prepare(points, calib, image_size, frame_id, stacklevel=4)
         if len(frame.points) == 0:
+            warnings.warn(f"{frame_id or 'detect'}: 0 detections: {why}", DetectWarning,
+                          stacklevel=3)  # 1 this, 2 torch.no_grad's wrapper, 3 the caller
             return _empty(self.class_names, frame_id)
         batch = collate([frame], self.cfg.data, training=False)
         det = self.model(batch.to(self.device))[0].to("cpu")

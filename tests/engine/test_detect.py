@@ -13,7 +13,7 @@ import parta2.engine.build as engine_build
 from parta2.cli import main
 from parta2.data.kitti import read_velodyne
 from parta2.data.pointcloud_io import write_pcd
-from parta2.engine.inference import Detector
+from parta2.engine.inference import Detector, DetectWarning
 from parta2.engine.train import train
 
 
@@ -87,7 +87,8 @@ def test_detector_api(toy_checkpoint, clouds):
     n_all = len(det.prepare(pts).points)
     n_fov = len(det.prepare(pts, calib=calib).points)
     assert 0 < n_fov < n_all  # the FOV crop applies only with a calibration
-    empty = det.detect(np.zeros((0, 4), np.float32))
+    with pytest.warns(DetectWarning, match="0 detections: the point cloud is empty"):
+        empty = det.detect(np.zeros((0, 4), np.float32))
     assert len(empty) == 0 and empty.names == det.class_names
 
 
@@ -101,4 +102,4 @@ def test_detect_errors(toy_checkpoint, toy_builder, tmp_path, capsys):
     np.save(tmp_path / "p.npy", np.zeros((3, 4), np.float32))
     rc = main(["detect", "--checkpoint", str(bad), str(tmp_path / "p.npy"), "--out",
                str(tmp_path / "o")])
-    assert rc == 1 and "cannot read the checkpoint" in capsys.readouterr().err
+    assert rc == 1 and "not a readable parta2 checkpoint" in capsys.readouterr().err

@@ -15,6 +15,7 @@ float32.
 
 from __future__ import annotations
 
+import errno
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -203,7 +204,8 @@ def read_calib(path: str | Path) -> Calibration:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"calibration file not found: {path}")
+        # errno + filename: callers (and the CLI) can name the path (exc.filename)
+        raise FileNotFoundError(errno.ENOENT, "calibration file not found", str(path))
     found: dict[str, np.ndarray] = {}
     for lineno, bline in enumerate(path.read_bytes().splitlines(), start=1):
         where = f"{path}:{lineno}"
