@@ -87,10 +87,10 @@ class Detector:
             cloud[:, : min(4, pts.shape[1])] = pts[:, :4]
         finite = np.isfinite(cloud).all(axis=1)
         n_bad = int(n_in - finite.sum())
-        if n_bad:
+        if n_bad and n_bad < n_in:  # all of them: the 0-detections warning says so
             warnings.warn(f"{where}: dropped {n_bad} of {n_in} points with NaN/inf values",
                           DetectWarning, stacklevel=stacklevel)
-            cloud = cloud[finite]
+        cloud = cloud[finite]
         size = tuple(image_size) if image_size is not None else tuple(DEFAULT_IMAGE_SIZE)
         frame = Frame(frame_id=frame_id, points=cloud, calib=calib, image_size=size)
         fov = calib is not None and self.cfg.data.fov_crop and len(cloud)
