@@ -248,6 +248,9 @@ def test_detect_out_is_an_existing_file(toy_checkpoint, toy_builder, tmp_path, c
     err = capsys.readouterr().err
     assert f"--out {out} exists and is not a folder" in err and "Traceback" not in err
     assert out.read_text() == "keep me"
+    assert _detect(toy_checkpoint, tmp_path / "a.npy", out=out / "sub") == 1
+    err = capsys.readouterr().err
+    assert f"parta2 detect: error: {out} is a file, not a folder (needed for {out / 'sub'})" in err
 
 
 def test_detect_directory_input(toy_checkpoint, toy_builder, tmp_path, capsys):

@@ -244,6 +244,11 @@ def user_error_message(exc: BaseException) -> str | None:
     if isinstance(exc, Parta2Error):
         return str(exc) or type(exc).__name__
     if isinstance(exc, OSError):
+        if isinstance(exc, NotADirectoryError) and isinstance(exc.filename, (str, bytes)):
+            blocker = next((q for q in Path(os.fsdecode(exc.filename)).parents
+                            if q.exists() and not q.is_dir()), None)
+            if blocker is not None:  # "--out results.txt/sub": name the file in the way
+                return f"{blocker} is a file, not a folder (needed for {exc.filename})"
         if exc.filename is not None:
             reason = exc.strerror or type(exc).__name__
             where = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "")

@@ -119,7 +119,7 @@ def _read_frame(data_dir: Path, frame_id: str):
         label = data_dir / "label_2" / f"{frame_id}.txt"
         objects = read_label(label) if label.is_file() else []
     except FileNotFoundError as exc:
-        raise DataFormatError(f"{where}: missing file {exc.filename}") from exc
+        raise DataFormatError(f"{where}: missing file {exc.filename or exc}") from exc
     except DataFormatError as exc:
         raise DataFormatError(f"{where}: {exc}") from exc
     return points, calib, size, [o for o in objects if o.type != "DontCare"]

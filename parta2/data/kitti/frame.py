@@ -168,7 +168,7 @@ def load_raw_frame(
     except DataFormatError as exc:
         raise DataFormatError(f"{where}: {exc}") from exc
     except FileNotFoundError as exc:
-        raise DataFormatError(f"{where}: missing file {exc.filename}") from exc
+        raise DataFormatError(f"{where}: missing file {exc.filename or exc}") from exc
     objects = [o for o in (annos or []) if o.type != "DontCare"]
     bad = [o for o in objects if not (np.isfinite(o.dimensions).all() and (o.dimensions > 0).all())]
     if bad:
