@@ -364,3 +364,21 @@ def test_detect_missing_calib_and_corrupt_checkpoint(toy_checkpoint, toy_builder
     (tmp_path / "x.ply").write_text("ply")
     assert _detect(toy_checkpoint, tmp_path / "x.ply", out=tmp_path / "o") == 1
     assert "unsupported point-cloud format '.ply'" in capsys.readouterr().err
+
+
+def test_detect_says_when_the_camera_fov_crop_left_nothing(toy_checkpoint, toy_builder,
+                                                           tmp_path, capsys):
+    from parta2.data.kitti.calibration import write_calib
+    from parta2.data.synthetic.calib import kitti_calibration
+
+    calib = tmp_path / "calib.txt"
+    write_calib(calib, kitti_calibration())
+    pts = _cloud()
+    pts[:, 0], pts[:, 1] = pts[:, 0] / 6.0, 30.0  # in range, far to the left: not in the image
+    np.save(tmp_path / "side.npy", pts)
+    out = tmp_path / "o"
+    assert main(["detect", "--checkpoint", str(toy_checkpoint), str(tmp_path / "side.npy"),
+                 "--out", str(out), "--calib", str(calib), "--device", "cpu"]) == 0
+    err = capsys.readouterr().err
+    assert "0 detections: none of the 64 points is inside the camera's field of view" in err
+    assert (out / "side.txt").read_text() == ""
