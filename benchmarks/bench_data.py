@@ -25,8 +25,7 @@ import torch
 from parta2.data.augment import augment_frame
 from parta2.data.config import DataConfig
 from parta2.data.database import build_database
-from parta2.data.kitti import KittiDataset
-from parta2.data.kitti.dataset import make_dataloader
+from parta2.data.dataset import KittiDataset, make_dataloader
 from parta2.data.pipeline import collate, crop_frame
 
 TARGET_FPS = 20.0

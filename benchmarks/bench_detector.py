@@ -39,7 +39,7 @@ from pathlib import Path
 
 import torch
 
-from parta2.data.kitti.dataset import KittiDataset
+from parta2.data.dataset import KittiDataset
 from parta2.data.pipeline import collate
 from parta2.data.synthetic import generate_dataset
 from parta2.engine.config import load_config

@@ -52,11 +52,15 @@ def _modules() -> dict[str, Path]:
     return mods
 
 
-def _imports(name: str, path: Path, mods: dict[str, Path]) -> set[str]:
-    """The parta2 modules that ``name``'s import statements load (besides ancestor packages)."""
+def _imports(name: str, path: Path, mods: dict[str, Path], module_level: bool = False) -> set[str]:
+    """The parta2 modules that ``name``'s import statements load (besides ancestor packages);
+    ``module_level``: only the statements run when the module is imported (not those inside
+    functions or classes)."""
     is_pkg = path.name == "__init__.py"
     out = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    tree = ast.parse(path.read_text(), str(path))
+    nodes = _top_level(tree) if module_level else ast.walk(tree)
+    for node in nodes:
         if isinstance(node, ast.Import):
             out.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -72,9 +76,38 @@ def _imports(name: str, path: Path, mods: dict[str, Path]) -> set[str]:
     return {m for m in out if m in mods and m != name}
 
 
+def _top_level(tree: ast.Module):
+    """Statements run at import: the module body, into if/try/with blocks, not into defs."""
+    todo = list(tree.body)
+    while todo:
+        node = todo.pop()
+        yield node
+        if isinstance(node, ast.If | ast.Try | ast.With):
+            for field in ("body", "orelse", "finalbody", "handlers"):
+                todo.extend(getattr(node, field, []))
+        elif isinstance(node, ast.ExceptHandler):
+            todo.extend(node.body)
+
+
 def _graph() -> dict[str, set[str]]:
     mods = _modules()
     return {name: _imports(name, path, mods) for name, path in mods.items()}
+
+
+def _graph_with_packages() -> dict[str, set[str]]:
+    """The import graph with the packages each import runs (``import parta2.data.kitti.frame``
+    runs ``parta2/data/kitti/__init__.py``). A package ``__init__`` contributes only what it
+    imports when it runs (its module-level imports), not the lazy ``__getattr__`` re-exports
+    of a facade such as ``parta2.model`` or the package root."""
+    mods = _modules()
+    graph = {}
+    for name, path in mods.items():
+        targets = _imports(name, path, mods, module_level=path.name == "__init__.py")
+        for t in list(targets):
+            parts = t.split(".")
+            targets.update(".".join(parts[:k]) for k in range(2, len(parts)))
+        graph[name] = {t for t in targets if t != name and not name.startswith(t + ".")}
+    return graph
 
 
 def _group(module: str) -> str:
@@ -132,6 +165,14 @@ def test_every_module_has_a_layer():
 def test_no_import_cycle():
     cycles = _cycles(_graph())
     assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_no_import_cycle_through_a_package():
+    """Counting the packages an import runs: ``data/database.py`` imported the KITTI file
+    boundary inside a function because the ``parta2.data.kitti`` package imported the dataset,
+    which imports the database — a cycle the plain graph does not show."""
+    cycles = _cycles(_graph_with_packages())
+    assert not cycles, "import cycles through packages:\n" + "\n".join(" <-> ".join(c) for c in cycles)
 
 
 def test_no_upward_or_sideways_import():

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from parta2.data.config import DEFAULT_CLASSES, SamplerConfig
+from parta2.data.kitti.frame import load_raw_frame, split_dir_and_ids
 from parta2.data.pipeline import box_owner
 from parta2.errors import DataFormatError
 from parta2.geometry import box_frame_to_points, points_in_boxes_pairs, points_to_box_frame
@@ -116,10 +117,6 @@ def build_database(
     Raises:
         DataFormatError: a malformed frame (named), unless ``skip_bad_frames``.
     """
-    # here, not at the top: the parta2.data.kitti package imports KittiDataset, which imports
-    # this module
-    from parta2.data.kitti.frame import load_raw_frame, split_dir_and_ids
-
     root = Path(root)
     classes = list(classes) if classes else list(DEFAULT_CLASSES)
     data_dir, ids = split_dir_and_ids(root, split)

@@ -16,8 +16,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from parta2.data.kitti import KittiDataset
-from parta2.data.kitti.dataset import make_dataloader
+from parta2.data.dataset import KittiDataset, make_dataloader
 from parta2.engine.checkpoint import load_checkpoint, load_model_state
 from parta2.engine.config import Config, config_from_dict
 from parta2.engine.distributed import pick_device

@@ -11,7 +11,7 @@ optimiser, scheduler, AMP scaler, ``(epoch, batch_in_epoch, step)`` and every
 process's RNG states. Nothing else carries state between steps: the data
 order is a function of ``(seed, epoch)`` (``engine.sampler.SeededSampler``),
 augmentation and the voxel subset functions of ``(data.seed, epoch, sample)``
-(``KittiDataset.set_epoch`` / ``FrameCollator``), the loader iterators are
+(``parta2.data.dataset.KittiDataset.set_epoch`` / ``FrameCollator``), the loader iterators are
 created inside a forked RNG (so the worker seeds they draw never move the global torch
 RNG, which is the dropout stream), a resumed epoch skips the consumed samples in the
 sampler, and evaluation runs inside a forked RNG. So on CPU a run stopped at

@@ -1,4 +1,4 @@
-"""parta2.data.kitti.KittiDataset and make_dataloader."""
+"""parta2.data.dataset: KittiDataset and make_dataloader."""
 
 from __future__ import annotations
 
@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from parta2.data.config import DataConfig, SamplerConfig
-from parta2.data.kitti import KittiDataset
-from parta2.data.kitti.dataset import make_dataloader
+from parta2.data.dataset import KittiDataset, make_dataloader
 from parta2.data.kitti.frame import kitti_difficulty
 from parta2.data.pipeline import box_owner
 from parta2.errors import DataFormatError

@@ -21,7 +21,8 @@ import pytest
 import torch
 from torch import nn
 
-from parta2.data.kitti import Calibration, KittiDataset, read_label
+from parta2.data.dataset import KittiDataset
+from parta2.data.kitti import Calibration, read_label
 from parta2.data.kitti.frame import detections_to_kitti
 from parta2.engine.config import load_config
 from parta2.engine.evaluate import evaluate_model
