@@ -12,7 +12,11 @@ On disk, in ``ROOT/gt_database/`` (written atomically, no pickle):
 
 Building reads one frame at a time and appends to the points file, so memory
 is bounded by one frame. Sampling memory-maps the points file (shared
-between DataLoader workers by the OS page cache).
+between DataLoader workers by the OS page cache). Building writes
+``{name}.<pid>.tmp`` temporaries and renames them at the end; a failed build
+removes its own, and a build first removes those a killed one left (their pid
+not running, or the older pid-less ``{name}.tmp``), naming the bytes freed in
+its summary.
 
 :class:`GTSampler` pastes objects where they were in their source scene
 (their LiDAR box; KITTI frames share the sensor pose relative to the road, as
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -79,6 +84,47 @@ def box_frame_to_lidar(
 
 # --------------------------------------------------------------------------- build
 
+_TEMP = re.compile(r"^[\w.-]+_(?:points\.bin|index\.json)(?:\.(\d+))?\.tmp$")
+"""Temporaries of :func:`build_database`: ``{split}_points.bin.<pid>.tmp`` (no pid: older)."""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, not ours
+        return True
+    return True
+
+
+def clean_stale_temporaries(db_dir: str | Path) -> tuple[int, int]:
+    """Remove the temporaries a killed :func:`build_database` left in ``db_dir`` (those
+    whose writer's pid is not running, or pid-less old names); ``(files, bytes)`` removed."""
+    files = size = 0
+    db_dir = Path(db_dir)
+    if not db_dir.is_dir():
+        return 0, 0
+    for path in db_dir.iterdir():
+        m = _TEMP.match(path.name)
+        if not m or not path.is_file():
+            continue
+        pid = int(m.group(1)) if m.group(1) else None
+        if pid is not None and (pid == os.getpid() or _pid_alive(pid)):
+            continue  # a live build's file
+        try:
+            n = path.stat().st_size
+            path.unlink()
+        except FileNotFoundError:
+            continue
+        files, size = files + 1, size + n
+    return files, size
+
+
+def _format_bytes(n: int) -> str:
+    return f"{n} bytes" if n < 1024 else (
+        f"{n / 1024:.1f} KB" if n < 1 << 20 else f"{n / (1 << 20):.1f} MB")
+
 
 def _pairs(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(point index, box index) of every point inside every box, sorted by box then point.
@@ -125,10 +171,41 @@ def build_database(
     data_dir, ids = split_dir_and_ids(root, split)
     db_dir = root / "gt_database"
     db_dir.mkdir(parents=True, exist_ok=True)
+    stale_files, stale_bytes = clean_stale_temporaries(db_dir)
     points_path, index_path = database_paths(db_dir, split)
-    tmp_points = points_path.with_name(points_path.name + ".tmp")
-    tmp_index = index_path.with_name(index_path.name + ".tmp")
+    tmp_points = points_path.with_name(f"{points_path.name}.{os.getpid()}.tmp")
+    tmp_index = index_path.with_name(f"{index_path.name}.{os.getpid()}.tmp")
+    try:
+        objects, offset, skipped = _extract(
+            data_dir, ids, split, classes, progress, skip_bad_frames, tmp_points, load_raw_frame)
+        index = {
+            "version": DB_VERSION,
+            "split": split,
+            "classes": classes,
+            "num_frames": len(ids) - skipped,
+            "objects": objects,
+        }
+        tmp_index.write_text(json.dumps(index))
+        os.replace(tmp_points, points_path)
+        os.replace(tmp_index, index_path)
+    except BaseException:
+        for tmp in (tmp_points, tmp_index):
+            tmp.unlink(missing_ok=True)
+        raise
+    per_class = {c: sum(o["name"] == c for o in objects) for c in classes}
+    listed = ", ".join(f"{c} {n}" for c, n in per_class.items())
+    extra = f", {skipped} bad frames skipped" if skipped else ""
+    stale = (f"; removed {stale_files} stale temporary file(s) of an interrupted prepare "
+             f"({_format_bytes(stale_bytes)})") if stale_files else ""
+    return (
+        f"gt database: {len(objects)} objects ({listed}) from {len(ids) - skipped} {split} "
+        f"frames{extra}, {offset} points -> {db_dir}{stale}"
+    )
 
+
+def _extract(data_dir, ids, split, classes, progress, skip_bad_frames, tmp_points,
+             load_raw_frame) -> tuple[list[dict], int, int]:
+    """Write every object's box-frame points to ``tmp_points``; (index entries, points, skipped)."""
     iterator = ids
     if progress:
         from tqdm import tqdm
@@ -144,7 +221,7 @@ def build_database(
             except DataFormatError as exc:
                 if not skip_bad_frames:
                     raise
-                warnings.warn(f"skipping bad frame {frame_id}: {exc}", stacklevel=2)
+                warnings.warn(f"skipping bad frame {frame_id}: {exc}", stacklevel=3)
                 skipped += 1
                 continue
             if len(frame.gt_boxes) == 0:
@@ -168,23 +245,7 @@ def build_database(
                     "truncated": float(frame.truncation[m]),
                 })
                 offset += int(counts[m])
-    index = {
-        "version": DB_VERSION,
-        "split": split,
-        "classes": classes,
-        "num_frames": len(ids) - skipped,
-        "objects": objects,
-    }
-    tmp_index.write_text(json.dumps(index))
-    os.replace(tmp_points, points_path)
-    os.replace(tmp_index, index_path)
-    per_class = {c: sum(o["name"] == c for o in objects) for c in classes}
-    listed = ", ".join(f"{c} {n}" for c, n in per_class.items())
-    extra = f", {skipped} bad frames skipped" if skipped else ""
-    return (
-        f"gt database: {len(objects)} objects ({listed}) from {len(ids) - skipped} {split} "
-        f"frames{extra}, {offset} points -> {db_dir}"
-    )
+    return objects, offset, skipped
 
 
 # --------------------------------------------------------------------------- sample

@@ -25,6 +25,10 @@ The data order and the augmentation randomness are functions of
 *is* the data-loader state. Writes go to a temporary file in the same folder,
 which is flushed and fsync'ed, then ``os.replace`` d over the target and the
 folder fsync'ed: a crash at any moment leaves either the old or the new file.
+A hard kill in the middle of a write can leave the temporary
+(``.<name>.<random>.tmp``, e.g. ``checkpoints/.last.pt.k3j9x2.tmp``, as large as a
+checkpoint); training removes those of its run folder at its next start, with the
+run's lock held (``engine.runlog.clean_stale_temporaries``).
 """
 
 from __future__ import annotations

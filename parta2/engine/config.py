@@ -89,6 +89,12 @@ class TrainConfig:
             (rank 0 evaluates while the others wait).
         max_nonfinite_steps: abort after this many consecutive steps with a
             non-finite loss or gradient (each one is skipped with a warning).
+        divergence_factor: stop with ``TrainingError`` ("training diverged") at the
+            first step whose loss, or gradient norm before clipping, exceeds this
+            many times its running value (a geometric moving average of the
+            accepted steps, checked after a warm-up of 3 steps); nothing is saved
+            at that step, so ``last.pt`` / ``best.pt`` stay the last checkpoints
+            written before it. 0 = off.
         log_every: write a ``metrics.jsonl`` line and refresh the bar's loss
             terms every this many steps.
         checkpoint_every: also write ``last.pt`` every this many steps
@@ -124,6 +130,7 @@ class TrainConfig:
     find_unused_parameters: bool = False
     dist_timeout_min: float = 60.0
     max_nonfinite_steps: int = 5
+    divergence_factor: float = 1000.0
     log_every: int = 10
     checkpoint_every: int = 0
     plot: bool = True
@@ -145,6 +152,9 @@ class TrainConfig:
             raise ValueError("min_lr_ratio must be in [0, 1] and warmup_ratio in (0, 1]")
         if not 0.0 < self.onecycle_pct_start < 1.0:
             raise ValueError("onecycle_pct_start must be in (0, 1)")
+        if self.divergence_factor != 0 and not self.divergence_factor > 1:
+            raise ValueError("divergence_factor must be > 1 (0 = off), got "
+                             f"{self.divergence_factor}")
         if self.grad_clip < 0:
             raise ValueError(f"grad_clip must be >= 0 (0 = off), got {self.grad_clip}")
 

@@ -21,7 +21,25 @@ Stopping: Ctrl-C (SIGINT) or SIGTERM asks the loop to stop after the current
 step; it writes ``last.pt`` and returns, so ``--resume`` loses nothing; a
 second Ctrl-C aborts at once. A hard kill loses the steps since the last
 checkpoint (``train.checkpoint_every``), never the checkpoint itself (atomic
-writes).
+writes); the temporary an interrupted write leaves is removed at the next start.
+
+The run folder. Everything is checked before anything is written into it: the
+config builds a model (a ``ValueError`` of the model build is a ``ConfigError``),
+the data split loads, and with ``--resume`` the checkpoint is read and loaded
+into the model, optimiser and scheduler. Then rank 0 takes the folder's lock
+(``RUN/.lock``, ``engine.runlog.RunLock``: a second writer is refused naming the
+holder's pid, a stale lock is replaced with a note), removes stale temporaries,
+and only then writes ``config.yaml`` and the logs. The lock is released when
+:func:`train` returns or raises.
+
+Skipped and diverging steps. A step whose loss or gradient is not finite (agreed
+over processes) is skipped: no update, and the BatchNorm running statistics the
+forward moved are put back bit-identical. A step whose loss, or gradient norm
+before clipping, exceeds ``train.divergence_factor`` times its running value
+stops the run with ``TrainingError("training diverged at step N ...")``, that
+step not applied and nothing saved: ``last.pt`` and ``best.pt`` stay the last
+checkpoints written before it (named in the message, with their step), which a
+``--resume --set train.lr=...`` continues from.
 """
 
 from __future__ import annotations
@@ -59,9 +77,9 @@ from parta2.engine.evaluate import (
     select_metric,
 )
 from parta2.engine.precise_bn import bn_layers, update_bn_stats
-from parta2.engine.runlog import RunLog
+from parta2.engine.runlog import RunLock, RunLog, clean_stale_temporaries, format_bytes
 from parta2.engine.sampler import SeededSampler, derive_seed
-from parta2.errors import CheckpointError, Parta2Error
+from parta2.errors import CheckpointError, ConfigError, Parta2Error
 
 __all__ = [
     "TrainResult",
@@ -74,7 +92,55 @@ __all__ = [
 
 
 class TrainingError(Parta2Error):
-    """Training cannot go on (e.g. too many non-finite losses in a row)."""
+    """Training cannot go on (too many non-finite losses in a row, or diverged)."""
+
+
+DIVERGENCE_WARMUP_STEPS = 3
+"""Accepted steps a quantity needs before its divergence check starts."""
+DIVERGENCE_EMA = 0.1
+"""Weight of a new step in the running (geometric) value of the divergence check."""
+
+
+class DivergenceMonitor:
+    """Running values of the loss and gradient norm; flags a step that exceeds ``factor``
+    times them.
+
+    The running value of a quantity is the exponential moving average of its
+    log (weight :data:`DIVERGENCE_EMA`), i.e. a geometric mean of the recent
+    accepted steps: a spike moves it by a tenth of its size in log space, so an
+    explosion that started during the warm-up is still caught a few steps on.
+    Only accepted (applied, finite, non-flagged) steps update it. ``factor`` 0 =
+    never flags. The state is plain data (kept in the checkpoint's ``progress``).
+    """
+
+    def __init__(self, factor: float, warmup: int = DIVERGENCE_WARMUP_STEPS,
+                 alpha: float = DIVERGENCE_EMA) -> None:
+        self.factor, self.warmup, self.alpha = float(factor), int(warmup), float(alpha)
+        self.state: dict[str, list[float]] = {}  # name -> [ema of log, count]
+
+    def reference(self, name: str) -> float | None:
+        """The running value of ``name`` (None before its first accepted step)."""
+        entry = self.state.get(name)
+        return math.exp(entry[0]) if entry else None
+
+    def exceeds(self, name: str, value: float) -> float | None:
+        """The running value if ``value`` diverges from it, else None."""
+        entry = self.state.get(name)
+        if (self.factor <= 0 or entry is None or entry[1] < self.warmup
+                or not math.isfinite(value) or value <= 0):
+            return None
+        ref = math.exp(entry[0])
+        return ref if value > self.factor * ref else None
+
+    def update(self, name: str, value: float) -> None:
+        if not math.isfinite(value) or value <= 0:
+            return
+        entry = self.state.get(name)
+        if entry is None:
+            self.state[name] = [math.log(value), 1]
+        else:
+            entry[0] = (1.0 - self.alpha) * entry[0] + self.alpha * math.log(value)
+            entry[1] += 1
 
 
 # --------------------------------------------------------------------------- optimisation
@@ -204,11 +270,15 @@ class _Trainer:
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.components = components
         self.dist, self.device = D.setup(device, cfg.train.dist_timeout_min)
-        self.log = RunLog(self.run_dir, enabled=self.dist.is_main, echo=progress)
+        self.log = RunLog(self.run_dir, enabled=self.dist.is_main, echo=progress, deferred=True)
         self.show_bar = progress and self.dist.is_main
         self.stop = _StopFlag()
         self.best_value: float | None = None
         self.metrics: dict = {}
+        self.lock: RunLock | None = None
+        self.saved_step: int | None = None  # step of the last.pt this run wrote or resumed
+        self.monitor = DivergenceMonitor(cfg.train.divergence_factor)
+        self.diverged: tuple[str, float, float | None] | None = None
 
     # ---------------------------------------------------------------- building
 
@@ -218,7 +288,13 @@ class _Trainer:
         if tcfg.deterministic:
             torch.use_deterministic_algorithms(True)
         seed_everything(tcfg.seed)  # identical initial weights on every rank
-        model = self.components.build_model(cfg).to(self.device)
+        try:
+            model = self.components.build_model(cfg)
+        except ConfigError:
+            raise
+        except ValueError as exc:  # the model's own checks of its config
+            raise ConfigError(f"the model cannot be built from this config: {exc}") from exc
+        model = model.to(self.device)
         if self.dist.enabled and tcfg.sync_bn:
             if self.device.type == "cuda":
                 model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
@@ -249,6 +325,17 @@ class _Trainer:
         else:
             self.ddp = model
         self.params = [p for p in model.parameters() if p.requires_grad]
+        self.bn_buffers = [b for m in bn_layers(model) for b in m.buffers(recurse=False)]
+
+    def _bn_snapshot(self) -> list[torch.Tensor]:
+        """Copies of every BatchNorm buffer (running mean/var, batch count)."""
+        return [b.detach().clone() for b in self.bn_buffers]
+
+    def _bn_restore(self, snapshot: list[torch.Tensor]) -> None:
+        """Put the BatchNorm buffers back (a skipped step leaves no trace)."""
+        with torch.no_grad():
+            for b, saved in zip(self.bn_buffers, snapshot):
+                b.copy_(saved)
 
     def _autocast(self):
         if self.use_amp:
@@ -270,16 +357,21 @@ class _Trainer:
                 scheduler=self.scheduler, scaler=self.scaler,
                 progress={"epoch": epoch, "batch_in_epoch": batch_in_epoch, "step": step,
                           "best_value": self.best_value, "world_size": self.dist.world_size,
-                          "steps_per_epoch": self.steps_per_epoch},
+                          "steps_per_epoch": self.steps_per_epoch,
+                          "divergence": self.monitor.state},
                 rng=rng, metrics=self.metrics,
             )
+        self.saved_step = step
         return path
 
     def restore(self) -> tuple[int, int, int]:
-        """Load last.pt; returns ``(epoch, batch_in_epoch, step)`` to continue from."""
+        """Load last.pt into the model, optimiser, scheduler and RNGs (nothing is written:
+        the run folder is touched only once this succeeded); returns ``(epoch,
+        batch_in_epoch, step)`` to continue from."""
         path = self.ckpt_dir / "last.pt"
         if not path.is_file():
             raise CheckpointError(f"--resume: nothing to resume, {path} does not exist")
+        self.resumed_stat = _file_stamp(path)
         ckpt = load_checkpoint(path)  # CPU: RNG states must stay CPU tensors; load_state_dict moves the rest
         diff = _config_diff(ckpt["config"], config_to_dict(self.cfg))
         if diff:
@@ -297,6 +389,8 @@ class _Trainer:
             self.scheduler.total_steps = self.total_steps
         prog = ckpt.get("progress") or {}
         self.best_value = prog.get("best_value")
+        self.monitor.state = {k: [float(v[0]), int(v[1])]
+                              for k, v in (prog.get("divergence") or {}).items()}
         self.metrics = dict(ckpt.get("metrics") or {})
         rng = ckpt.get("rng") or []
         if len(rng) == self.dist.world_size:
@@ -310,9 +404,47 @@ class _Trainer:
             self.log.info("the number of steps per epoch changed since the checkpoint: "
                           "continuing at the start of its next epoch")
             epoch, batch = (epoch + 1, 0) if batch else (epoch, 0)
-        self.log.truncate_after(step)
+        self.saved_step = int(prog["step"])
         self.log.info(f"resumed from {path} at epoch {epoch + 1}, batch {batch}, step {step}")
         return epoch, batch, step
+
+    def _take_folder(self, resume: bool) -> None:
+        """Rank 0, once everything is validated: lock the run folder, re-check it under the
+        lock, remove stale temporaries, write config.yaml and open the logs."""
+        self.lock = RunLock(self.run_dir)
+        note = self.lock.acquire()
+        if note:
+            self.log.info(note)
+        if not resume and (self.ckpt_dir / "last.pt").exists():
+            raise Parta2Error(f"{self.run_dir} already holds a run; pass --resume to continue "
+                              "it or choose another --out")
+        files, size = clean_stale_temporaries(self.run_dir, older_than=self.lock.acquired_at)
+        if files:
+            self.log.info(f"removed {files} stale temporary file(s) of an interrupted write "
+                          f"({format_bytes(size)}) from {self.run_dir}")
+        save_config(self.cfg, self.run_dir / "config.yaml")
+        self.log.open()
+
+    def release(self) -> None:
+        """Drop the run folder's lock (rank 0; idempotent)."""
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
+
+    def _checkpoint_note(self) -> str:
+        """Which checkpoints exist (the truth, for an abort message)."""
+        last, best = self.ckpt_dir / "last.pt", self.ckpt_dir / "best.pt"
+        if last.is_file():
+            at = f" (step {self.saved_step})" if self.saved_step is not None else ""
+            note = f"the last checkpoint is {last}{at}"
+        else:
+            every = self.tcfg.checkpoint_every
+            due = min(every, self.steps_per_epoch) if every else self.steps_per_epoch
+            note = (f"no checkpoint has been written (the first was due at step {due}, "
+                    f"train.checkpoint_every={self.tcfg.checkpoint_every})")
+        if best.is_file():
+            note += f"; best: {best}"
+        return note
 
     # ---------------------------------------------------------------- evaluation
 
@@ -388,19 +520,32 @@ class _Trainer:
         with torch.random.fork_rng(devices=[]):
             return iter(self.loader)
 
-    def step(self, batch) -> tuple[bool, Any, float]:
-        """One optimisation step; returns (finite, the ``Losses``, gradient norm)."""
+    def step(self, batch) -> tuple[str, Any, float]:
+        """One optimisation step; returns (``"ok"``, ``"skipped"`` (non-finite) or
+        ``"diverged"``, the ``Losses``, gradient norm before clipping).
+
+        A skipped or diverged step changes nothing: no update, and the BatchNorm
+        buffers the train-mode forward moved are restored.
+        """
         batch = batch.to(self.device)
+        bn = self._bn_snapshot()
         with self._autocast():
             losses = self.ddp(batch)
         loss = losses.total
-        bad = torch.stack([(~torch.isfinite(loss.detach())).float(),
-                           torch.tensor(float(self.stop.requested), device=loss.device)])
-        bad = D.all_reduce_max(bad, self.dist)
-        self.stop_all = bool(bad[1] > 0)
-        if bad[0] > 0:
+        value = float(loss.detach())
+        ref = self.monitor.exceeds("loss", value)
+        flags = torch.tensor([0.0 if math.isfinite(value) else 1.0, float(self.stop.requested),
+                              0.0 if ref is None else 1.0], device=loss.device)
+        flags = D.all_reduce_max(flags, self.dist)
+        self.stop_all = bool(flags[1] > 0)
+        if flags[0] > 0 or flags[2] > 0:
             self.optimizer.zero_grad(set_to_none=True)
-            return False, losses, float("nan")
+            self._bn_restore(bn)
+            if flags[0] > 0:
+                return "skipped", losses, float("nan")
+            self.diverged = ("loss", value, ref if ref is not None
+                             else self.monitor.reference("loss"))
+            return "diverged", losses, float("nan")
         if self.scaler is not None:
             self.scaler.scale(loss).backward()
             self.scaler.unscale_(self.optimizer)
@@ -409,29 +554,61 @@ class _Trainer:
         max_norm = self.tcfg.grad_clip if self.tcfg.grad_clip > 0 else float("inf")
         grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, max_norm))
         finite = math.isfinite(grad_norm)
+        gref = self.monitor.exceeds("grad_norm", grad_norm)  # same on every rank (DDP)
+        if gref is not None:
+            self.optimizer.zero_grad(set_to_none=True)
+            self._bn_restore(bn)
+            self.diverged = ("gradient norm", grad_norm, gref)
+            return "diverged", losses, grad_norm
         if self.scaler is not None:  # the scaler skips inf/nan steps itself (and lowers its scale)
+            scale = self.scaler.get_scale()
             self.scaler.step(self.optimizer)
             self.scaler.update()
+            if self.scaler.get_scale() < scale:  # it skipped this one
+                self._bn_restore(bn)
             finite = True
         elif finite:
             self.optimizer.step()
+        else:
+            self._bn_restore(bn)
         self.optimizer.zero_grad(set_to_none=True)
-        return finite, losses, grad_norm
+        if finite:
+            self.monitor.update("loss", value)
+            self.monitor.update("grad_norm", grad_norm)
+        return ("ok" if finite else "skipped"), losses, grad_norm
 
     def run(self, resume: bool, max_steps: int | None) -> TrainResult:
         tcfg = self.tcfg
-        if self.dist.is_main:
-            if not resume and (self.ckpt_dir / "last.pt").exists():
+        last = self.ckpt_dir / "last.pt"
+        if self.dist.is_main:  # cheap checks first (repeated under the lock)
+            if not resume and last.exists():
                 raise Parta2Error(f"{self.run_dir} already holds a run; pass --resume to continue "
                                   "it or choose another --out")
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            save_config(self.cfg, self.run_dir / "config.yaml")
-        D.barrier(self.dist)
+            if resume and not last.is_file():
+                raise CheckpointError(f"--resume: nothing to resume, {last} does not exist")
+        # validate everything before the run folder is touched
         self.build()
         epoch, batch_in_epoch, step = 0, 0, 0
         if resume:
             epoch, batch_in_epoch, step = self.restore()
-        else:
+        failure: BaseException | None = None
+        if self.dist.is_main:
+            try:
+                self._take_folder(resume)
+                if resume and _file_stamp(last) != self.resumed_stat:  # replaced meanwhile
+                    epoch, batch_in_epoch, step = self.restore()
+                if resume:
+                    self.log.truncate_after(step)
+            except Exception as exc:  # re-raised below, once the other ranks know
+                failure = exc
+        if self.dist.enabled:  # the other ranks must not wait for a rank 0 that gave up
+            failed = D.all_reduce_max(torch.tensor([float(failure is not None)],
+                                                   device=self.device), self.dist)
+            if failed[0] > 0 and failure is None:
+                raise TrainingError("rank 0 could not take the run folder (see its message)")
+        if failure is not None:
+            raise failure
+        if not resume:
             seed_everything(derive_seed(tcfg.seed, 1, self.dist.rank))  # dropout stream per rank
             self.log.info(f"training {type(self.model).__name__} on {self.device} x "
                           f"{self.dist.world_size}: {len(self.train_set)} frames, "
@@ -470,19 +647,32 @@ class _Trainer:
                            self.dist.rank)
 
     def _train_step(self, batch, bar, epoch: int, step: int) -> None:
-        """:meth:`step` plus the scheduler, non-finite bookkeeping and logging (``step``: 1-based)."""
-        finite, losses, grad_norm = self.step(batch)
+        """:meth:`step` plus the scheduler, non-finite / divergence bookkeeping and logging
+        (``step``: 1-based)."""
+        status, losses, grad_norm = self.step(batch)
+        if status == "diverged":
+            what, value, ref = self.diverged
+            running = f"{ref:.3g}" if ref is not None else "n/a"
+            message = (f"training diverged at step {step}: {what} {value:.3g} vs running "
+                       f"{running} (more than train.divergence_factor="
+                       f"{self.tcfg.divergence_factor:g} times); lower train.lr (now "
+                       f"{self.tcfg.lr:g}). The step was not applied and nothing was saved; "
+                       f"{self._checkpoint_note()}")
+            self.log.info(f"warning: {message}", echo=False)  # the caller prints the error
+            raise TrainingError(message)
         self.scheduler.step()
         bar.update(1)
-        if not finite:
+        if status == "skipped":
             self.nonfinite += 1
             self.log.info(f"step {step}: non-finite loss or gradient "
                           f"({losses.as_floats()}); step skipped ({self.nonfinite} in a row)")
             if self.nonfinite >= self.tcfg.max_nonfinite_steps:
-                raise TrainingError(
+                message = (
                     f"{self.nonfinite} consecutive steps with a non-finite loss/gradient (last "
-                    f"at step {step}); lower train.lr or check the data. The last good "
-                    f"checkpoint is {self.ckpt_dir / 'last.pt'}")
+                    f"at step {step}); lower train.lr (now {self.tcfg.lr:g}) or check the data; "
+                    f"{self._checkpoint_note()}")
+                self.log.info(message, echo=False)
+                raise TrainingError(message)
             return
         self.nonfinite = 0
         if step % self.tcfg.log_every == 0 or step == self.total_steps:
@@ -546,4 +736,14 @@ def train(
     try:
         return trainer.run(resume, max_steps)
     finally:
+        trainer.release()
         trainer.dist.shutdown()
+
+
+def _file_stamp(path: Path) -> tuple[int, int, int] | None:
+    """(inode, size, mtime) of a file (None if missing): was it replaced?"""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
