@@ -97,16 +97,16 @@ def test_diverging_run_stops_with_exit_1_and_saves_nothing(tmp_path, monkeypatch
     rc = _train(tmp_path, run, "train.lr=1000.0", "train.checkpoint_every=1", "train.epochs=3")
     err = capsys.readouterr().err
     assert rc == 1, err
-    assert "parta2 train: error: training diverged at step 4: loss " in err
+    assert "parta2 train: error: training diverged at step 2: loss " in err
     assert "vs running" in err and "lower train.lr (now 1000)" in err
     assert "Traceback" not in err
     # nothing saved at the divergent step: last.pt is step 3's, named with its step; no best.pt
     last = run / "checkpoints" / "last.pt"
-    assert f"the last checkpoint is {last} (step 3)" in err
-    assert load_checkpoint(last)["progress"]["step"] == 3
+    assert f"the last checkpoint is {last} (step 1)" in err
+    assert load_checkpoint(last)["progress"]["step"] == 1
     assert not (run / "checkpoints" / "best.pt").exists()
-    assert [r["step"] for r in read_metrics(run / "metrics.jsonl")] == [1, 2, 3]
-    assert "warning: training diverged at step 4" in (run / "log.txt").read_text()
+    assert [r["step"] for r in read_metrics(run / "metrics.jsonl")] == [1]
+    assert "warning: training diverged at step 2" in (run / "log.txt").read_text()
     assert not (run / ".lock").exists()  # released on the exception too
 
 

@@ -92,9 +92,9 @@ class TrainConfig:
         divergence_factor: stop with ``TrainingError`` ("training diverged") at the
             first step whose loss, or gradient norm before clipping, exceeds this
             many times its running value (a geometric moving average of the
-            accepted steps, checked after a warm-up of 3 steps); nothing is saved
-            at that step, so ``last.pt`` / ``best.pt`` stay the last checkpoints
-            written before it. 0 = off.
+            accepted steps; during a warm-up of 3 steps only ``factor ** 2``
+            counts); nothing is saved at that step, so ``last.pt`` / ``best.pt``
+            stay the last checkpoints written before it. 0 = off.
         log_every: write a ``metrics.jsonl`` line and refresh the bar's loss
             terms every this many steps.
         checkpoint_every: also write ``last.pt`` every this many steps

@@ -36,10 +36,12 @@ Skipped and diverging steps. A step whose loss or gradient is not finite (agreed
 over processes) is skipped: no update, and the BatchNorm running statistics the
 forward moved are put back bit-identical. A step whose loss, or gradient norm
 before clipping, exceeds ``train.divergence_factor`` times its running value
-stops the run with ``TrainingError("training diverged at step N ...")``, that
-step not applied and nothing saved: ``last.pt`` and ``best.pt`` stay the last
-checkpoints written before it (named in the message, with their step), which a
-``--resume --set train.lr=...`` continues from.
+(its square during the first 3 steps) stops the run with
+``TrainingError("training diverged at step N ...")``, that step not applied and
+nothing saved: ``last.pt`` and ``best.pt`` stay the last checkpoints written
+before it (named in the message, with their step). The loss of step N measures
+the update of step N - 1, so that ``last.pt`` may already hold diverging weights:
+a fresh run with a lower ``train.lr`` is the safe way on.
 """
 
 from __future__ import annotations
@@ -109,6 +111,8 @@ class DivergenceMonitor:
     log (weight :data:`DIVERGENCE_EMA`), i.e. a geometric mean of the recent
     accepted steps: a spike moves it by a tenth of its size in log space, so an
     explosion that started during the warm-up is still caught a few steps on.
+    During the warm-up (the first ``warmup`` accepted steps, when the running value
+    rests on one or two steps) only a jump of ``factor ** 2`` is flagged.
     Only accepted (applied, finite, non-flagged) steps update it. ``factor`` 0 =
     never flags. The state is plain data (kept in the checkpoint's ``progress``).
     """
@@ -124,13 +128,14 @@ class DivergenceMonitor:
         return math.exp(entry[0]) if entry else None
 
     def exceeds(self, name: str, value: float) -> float | None:
-        """The running value if ``value`` diverges from it, else None."""
+        """The running value if ``value`` diverges from it, else None (during the warm-up
+        only a jump of ``factor ** 2`` counts)."""
         entry = self.state.get(name)
-        if (self.factor <= 0 or entry is None or entry[1] < self.warmup
-                or not math.isfinite(value) or value <= 0):
+        if self.factor <= 0 or entry is None or not math.isfinite(value) or value <= 0:
             return None
         ref = math.exp(entry[0])
-        return ref if value > self.factor * ref else None
+        factor = self.factor if entry[1] >= self.warmup else self.factor ** 2
+        return ref if value > factor * ref else None
 
     def update(self, name: str, value: float) -> None:
         if not math.isfinite(value) or value <= 0:
@@ -657,8 +662,10 @@ class _Trainer:
                        f"{running} (more than train.divergence_factor="
                        f"{self.tcfg.divergence_factor:g} times); lower train.lr (now "
                        f"{self.tcfg.lr:g}). The step was not applied and nothing was saved; "
-                       f"{self._checkpoint_note()}")
+                       f"{self._checkpoint_note()}" + (" (written before this step: it may "
+                       "already hold the diverging weights)" if self.saved_step else ""))
             self.log.info(f"warning: {message}", echo=False)  # the caller prints the error
+            bar.close()  # the error line goes below the bar, not onto it
             raise TrainingError(message)
         self.scheduler.step()
         bar.update(1)
@@ -672,6 +679,7 @@ class _Trainer:
                     f"at step {step}); lower train.lr (now {self.tcfg.lr:g}) or check the data; "
                     f"{self._checkpoint_note()}")
                 self.log.info(message, echo=False)
+                bar.close()
                 raise TrainingError(message)
             return
         self.nonfinite = 0
