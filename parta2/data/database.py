@@ -174,7 +174,7 @@ def build_database(
     tmp_index = index_path.with_name(f"{index_path.name}.{os.getpid()}.tmp")
     try:
         objects, offset, skipped = _extract(
-            data_dir, ids, split, classes, progress, skip_bad_frames, tmp_points, load_raw_frame)
+            data_dir, ids, split, classes, progress, skip_bad_frames, tmp_points)
         index = {
             "version": DB_VERSION,
             "split": split,
@@ -200,8 +200,8 @@ def build_database(
     )
 
 
-def _extract(data_dir, ids, split, classes, progress, skip_bad_frames, tmp_points,
-             load_raw_frame) -> tuple[list[dict], int, int]:
+def _extract(data_dir, ids, split, classes, progress, skip_bad_frames, tmp_points
+             ) -> tuple[list[dict], int, int]:
     """Write every object's box-frame points to ``tmp_points``; (index entries, points, skipped)."""
     iterator = ids
     if progress:
