@@ -15,6 +15,7 @@ from typing import Any
 
 import torch
 from torch import nn
+from torch.overrides import TorchFunctionMode
 
 from parta2.data.kitti import KittiDataset
 from parta2.data.kitti.dataset import make_dataloader
@@ -66,11 +67,38 @@ def default_components() -> Components:
     return Components(_build_model, _build_dataset, _make_loader)
 
 
+class _SkipRandomInit(TorchFunctionMode):
+    """Within it, the random weight initialisers (``nn.init``'s and the in-place
+    ``Tensor.uniform_`` / ``normal_`` they call) are no-ops that return their
+    tensor: for a model about to receive every weight from a checkpoint (strict
+    load), drawing them is wasted time — 1.6 s of a cold ``parta2 detect`` with the
+    small synthetic config's 45 M-weight stage-II layer. A torch function mode is
+    thread-local, so a model built at the same time in another thread is not touched.
+    """
+
+    _SKIP = frozenset({
+        torch.Tensor.uniform_, torch.Tensor.normal_, nn.init.uniform_, nn.init.normal_,
+        nn.init.trunc_normal_, nn.init.kaiming_uniform_, nn.init.kaiming_normal_,
+        nn.init.xavier_uniform_, nn.init.xavier_normal_, nn.init.orthogonal_, nn.init.sparse_,
+    })
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if func in self._SKIP:
+            return args[0] if args else kwargs["tensor"]
+        return func(*args, **(kwargs or {}))
+
+
 def model_from_checkpoint(
     path: str | Path, device: str | torch.device | None = None,
     build_model: Callable[[Config], nn.Module] | None = None,
 ) -> tuple[nn.Module, Config]:
     """The eval-mode model of a checkpoint and its run config.
+
+    Reads either kind of checkpoint (``engine.checkpoint``): a weights-only file
+    (``best.pt``) is the smaller read; of a full one (``last.pt``) only the model
+    part is read (memory-mapped) and verified, never the optimiser state. The
+    model is built without drawing random initial weights: the strict state load
+    sets every parameter and buffer.
 
     Args:
         device: default cuda if available, else cpu.
@@ -79,7 +107,7 @@ def model_from_checkpoint(
         CheckpointError: unreadable checkpoint, a config this parta2 cannot read,
             or weights that do not fit the model.
     """
-    ckpt = load_checkpoint(path)
+    ckpt = load_checkpoint(path, for_inference=True)
     try:
         cfg = config_from_dict(ckpt["config"])
     except ConfigError as exc:
@@ -89,7 +117,9 @@ def model_from_checkpoint(
                               f"config's {cfg.class_names}")
     if build_model is None:
         build_model = default_components().build_model
-    model = build_model(cfg)
+    with _SkipRandomInit():
+        model = build_model(cfg)
     load_model_state(model, ckpt, source=path)
+    del ckpt  # the state is copied into the model: release the file mapping
     device = pick_device(str(device) if device is not None else None)
     return model.to(device).eval(), cfg

@@ -1,24 +1,44 @@
 """Checkpoints: one file per snapshot, written atomically, validated on load.
 
-A checkpoint is a ``torch.save`` d dict (loadable with ``weights_only=True``:
-only tensors and plain Python containers inside)::
+Two kinds, both ``torch.save`` d dicts loadable with ``weights_only=True`` (only
+tensors and plain Python containers inside):
+
+* **full** (``kind: "full"``, a run's ``last.pt``): everything ``--resume`` needs.
+* **weights** (``kind: "weights"``, a run's ``best.pt``, :func:`export_weights`):
+  what inference needs — no optimiser, scheduler, scaler or RNG state. A third of
+  the size (the small synthetic config: 220 MB instead of 659 MB; Adam keeps two
+  moments per weight) and what ``parta2 detect`` / ``evaluate`` read fastest.
+  ``--resume`` refuses it (:func:`check_resumable`).
+
+Contents::
 
     format        "parta2-checkpoint"
-    version       CHECKPOINT_VERSION (int)
+    version       CHECKPOINT_VERSION (int; 1 = before the two kinds, still read)
+    kind          "full" or "weights"
     parta2_version
     config        the resolved run config as plain data (engine.config.Config)
     class_names   list[str]; label k is class_names[k - 1]
     model         model state_dict (DDP wrapper stripped)
-    optimizer / scheduler / scaler   their state_dicts, or None
     progress      {"epoch", "batch_in_epoch", "step", "best_value", "world_size"}:
                   ``epoch`` is the epoch in progress (0-based), ``batch_in_epoch``
                   the batches of it already consumed, ``step`` the global step
+    metrics       the latest evaluation metrics (flat dict) or {}
+    -- full only (TRAINING_KEYS):
+    optimizer / scheduler / scaler   their state_dicts, or None
     rng           per-rank RNG states: list (index = rank) of
                   {"python", "numpy", "torch", "cuda"}
-    metrics       the latest evaluation metrics (flat dict) or {}
-    digest        BLAKE2b of everything above (tensor bytes included): torch's zip
-                  reader does not check CRCs, so a flipped byte in tensor data would
-                  otherwise load silently
+    -- both:
+    digest        {"algorithm": "sha256", "weights": hex, "training": hex or None}:
+                  SHA-256 of the entries above (tensor bytes included) in two
+                  sections, everything but TRAINING_KEYS ("weights") and
+                  TRAINING_KEYS ("training"). torch's zip reader does not check
+                  CRCs, so a flipped byte in tensor data would otherwise load
+                  silently. Version 1 files hold one BLAKE2b hex string over all.
+
+Loading for inference (``load_checkpoint(..., for_inference=True)``) memory-maps
+the file and reads and verifies only the "weights" section, so even a full
+checkpoint's optimiser state is never read; the training entries are left out of
+the returned dict.
 
 The data order and the augmentation randomness are functions of
 ``(seed, epoch, sample index)`` (see ``engine.sampler``), so ``progress``
@@ -50,7 +70,11 @@ __all__ = [
     "atomic_save",
     "atomic_copy",
     "save_checkpoint",
+    "save_weights",
+    "export_weights",
     "load_checkpoint",
+    "check_resumable",
+    "is_resumable",
     "load_model_state",
     "capture_rng_state",
     "restore_rng_state",
@@ -59,7 +83,10 @@ __all__ = [
 ]
 
 CHECKPOINT_FORMAT = "parta2-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+KIND_FULL = "full"
+KIND_WEIGHTS = "weights"
+TRAINING_KEYS = ("optimizer", "scheduler", "scaler", "rng")
 _REQUIRED_KEYS = ("format", "version", "config", "class_names", "model")
 
 
@@ -102,7 +129,7 @@ def atomic_save(obj: Any, path: str | Path) -> None:
 
 
 def atomic_copy(src: str | Path, dst: str | Path) -> None:
-    """Copy a file atomically (e.g. ``last.pt`` -> ``best.pt``)."""
+    """Copy a file atomically."""
     with open(src, "rb") as fin:
         _atomic_write(Path(dst), lambda f: shutil.copyfileobj(fin, f, 1 << 20))
 
@@ -155,7 +182,7 @@ def _digest_update(h, obj: Any) -> None:
     if isinstance(obj, torch.Tensor):
         t = obj.detach().cpu().contiguous()
         h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        h.update(t.reshape(-1).view(torch.uint8).numpy())  # the buffer itself: no copy
     elif isinstance(obj, dict):
         h.update(b"D%d" % len(obj))
         for k in sorted(obj, key=repr):
@@ -169,11 +196,56 @@ def _digest_update(h, obj: Any) -> None:
         h.update(repr(obj).encode())
 
 
-def payload_digest(payload: dict) -> str:
-    """Hex BLAKE2b of a checkpoint payload (its ``digest`` entry excluded)."""
+def _section_digest(payload: dict, training: bool) -> str | None:
+    keys = [k for k in payload if k != "digest" and (k in TRAINING_KEYS) == training]
+    if training and not keys:
+        return None
+    h = hashlib.sha256()  # SHA-NI: 3-4x BLAKE2b's speed on current x86
+    _digest_update(h, {k: payload[k] for k in keys})
+    return h.hexdigest()
+
+
+def payload_digest(payload: dict) -> dict:
+    """The ``digest`` entry of a checkpoint payload (its own ``digest`` excluded)."""
+    return {"algorithm": "sha256", "weights": _section_digest(payload, False),
+            "training": _section_digest(payload, True)}
+
+
+def _legacy_digest(payload: dict) -> str:
+    """Version 1: one BLAKE2b over everything but ``digest``."""
     h = hashlib.blake2b(digest_size=16)
     _digest_update(h, {k: v for k, v in payload.items() if k != "digest"})
     return h.hexdigest()
+
+
+def _verify_digest(ckpt: dict, path: Path, for_inference: bool) -> None:
+    stored = ckpt.get("digest")
+    if stored is None:
+        return
+    if isinstance(stored, str):  # version 1
+        ok = stored == _legacy_digest(ckpt)
+    elif isinstance(stored, dict) and stored.get("algorithm") == "sha256":
+        ok = stored.get("weights") == _section_digest(ckpt, False) and (
+            for_inference or stored.get("training") == _section_digest(ckpt, True))
+    else:
+        ok = False
+    if not ok:
+        raise CheckpointError(f"{path}: checkpoint is corrupt (content digest mismatch)")
+
+
+def _payload(kind: str, model: nn.Module, config: dict, class_names: list[str],
+             progress: dict | None, metrics: dict | None) -> dict:
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "kind": kind,
+        "parta2_version": __version__,
+        "config": config,
+        "class_names": list(class_names),
+        "model": unwrap_model(model).state_dict(),
+        "progress": dict(progress or {}),
+        "metrics": dict(metrics or {}),
+    }
 
 
 def save_checkpoint(
@@ -189,43 +261,86 @@ def save_checkpoint(
     rng: list[dict] | None = None,
     metrics: dict | None = None,
 ) -> None:
-    """Write a checkpoint atomically (see the module docstring for its contents).
+    """Write a full (resumable) checkpoint atomically (see the module docstring).
 
     Args:
         model: the model (a DDP wrapper is unwrapped).
         config: the resolved run config as plain data (``config_to_dict(cfg)``).
         rng: per-rank RNG states (index = rank); default: this process's only.
     """
-    payload = {
-        "format": CHECKPOINT_FORMAT,
-        "version": CHECKPOINT_VERSION,
-        "parta2_version": __version__,
-        "config": config,
-        "class_names": list(class_names),
-        "model": unwrap_model(model).state_dict(),
+    payload = _payload(KIND_FULL, model, config, class_names, progress, metrics)
+    payload.update({
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "scheduler": scheduler.state_dict() if scheduler is not None else None,
         "scaler": scaler.state_dict() if scaler is not None else None,
-        "progress": dict(progress or {}),
         "rng": rng if rng is not None else [capture_rng_state()],
-        "metrics": dict(metrics or {}),
-    }
+    })
     payload["digest"] = payload_digest(payload)
     atomic_save(payload, path)
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """Read and validate a checkpoint.
+def save_weights(
+    path: str | Path,
+    *,
+    model: nn.Module,
+    config: dict,
+    class_names: list[str],
+    progress: dict | None = None,
+    metrics: dict | None = None,
+) -> None:
+    """Write a weights-only checkpoint atomically: the model, its config and class
+    names, progress and metrics — no optimiser/scheduler/scaler/RNG state (not resumable)."""
+    payload = _payload(KIND_WEIGHTS, model, config, class_names, progress, metrics)
+    payload["digest"] = payload_digest(payload)
+    atomic_save(payload, path)
 
+
+def export_weights(src: str | Path, dst: str | Path) -> None:
+    """The weights-only checkpoint of checkpoint ``src`` (either kind, any version) at ``dst``."""
+    ckpt = load_checkpoint(src, for_inference=True)
+    payload = {k: v for k, v in ckpt.items() if k not in TRAINING_KEYS and k != "digest"}
+    payload.update({"version": CHECKPOINT_VERSION, "kind": KIND_WEIGHTS})
+    payload["digest"] = payload_digest(payload)
+    atomic_save(payload, dst)
+
+
+def is_resumable(ckpt: dict) -> bool:
+    """Whether ``ckpt`` holds the training state ``--resume`` needs (a full checkpoint)."""
+    return ckpt.get("kind", KIND_FULL) == KIND_FULL and ckpt.get("optimizer") is not None
+
+
+def check_resumable(ckpt: dict, path: str | Path) -> None:
+    """Raise CheckpointError unless ``ckpt`` is a full checkpoint (see :func:`is_resumable`)."""
+    if not is_resumable(ckpt):
+        raise CheckpointError(
+            f"{path}: a weights-only checkpoint (like best.pt: model weights for detect/"
+            f"evaluate, no optimiser, scheduler or RNG state) cannot be resumed; --resume "
+            f"needs the run's full checkpoint checkpoints/last.pt")
+
+
+def _is_zip(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(4) == b"PK\x03\x04"
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", *,
+                    for_inference: bool = False) -> dict:
+    """Read and validate a checkpoint (either kind).
+
+    Args:
+        for_inference: memory-map the file and read and verify only what inference
+            needs: the returned dict lacks TRAINING_KEYS (a full checkpoint's optimiser
+            state is neither read nor checked).
     Raises:
         CheckpointError: the file is missing, truncated or corrupt (unreadable
-            archive, failed CRC), not a parta2 checkpoint, or of a newer format.
+            archive, failed digest), not a parta2 checkpoint, or of a newer format.
     """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        mmap = for_inference and _is_zip(path)  # torch's mmap error hides "corrupt" otherwise
+        ckpt = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as exc:  # torch raises RuntimeError/UnpicklingError/EOFError/...
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CheckpointError(
@@ -241,8 +356,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
             f"{path}: checkpoint format version {ckpt['version']!r} is newer than this parta2 "
             f"supports ({CHECKPOINT_VERSION}); upgrade parta2"
         )
-    if "digest" in ckpt and ckpt["digest"] != payload_digest(ckpt):
-        raise CheckpointError(f"{path}: checkpoint is corrupt (content digest mismatch)")
+    _verify_digest(ckpt, path, for_inference)
+    if for_inference:
+        for key in TRAINING_KEYS:
+            ckpt.pop(key, None)
     return ckpt
 
 

@@ -3,7 +3,8 @@
 One step: collate -> forward (``structures.Losses``) -> finite check (agreed
 over processes) -> backward -> gradient clipping -> optimiser step ->
 scheduler step (per iteration). The run folder gets ``config.yaml``,
-``checkpoints/{last,best}.pt``, ``log.txt``, ``metrics.jsonl`` and
+``checkpoints/{last,best}.pt`` (``last.pt`` full and resumable, ``best.pt``
+weights only: see ``engine.checkpoint``), ``log.txt``, ``metrics.jsonl`` and
 ``loss.png`` / ``ap.png`` (see ``engine.runlog``).
 
 Exact resume. A checkpoint is written at a step boundary and holds the model,
@@ -43,12 +44,13 @@ from tqdm import tqdm
 from parta2.engine import distributed as D
 from parta2.engine.build import Components, default_components
 from parta2.engine.checkpoint import (
-    atomic_copy,
     capture_rng_state,
+    check_resumable,
     load_checkpoint,
     load_model_state,
     restore_rng_state,
     save_checkpoint,
+    save_weights,
     unwrap_model,
 )
 from parta2.engine.config import Config, TrainConfig, config_to_dict, save_config
@@ -259,8 +261,13 @@ class _Trainer:
 
     # ---------------------------------------------------------------- checkpoints
 
+    def _progress(self, epoch: int, batch_in_epoch: int, step: int) -> dict:
+        return {"epoch": epoch, "batch_in_epoch": batch_in_epoch, "step": step,
+                "best_value": self.best_value, "world_size": self.dist.world_size,
+                "steps_per_epoch": self.steps_per_epoch}
+
     def save(self, epoch: int, batch_in_epoch: int, step: int) -> Path:
-        """Write last.pt (collective: every rank's RNG state is gathered)."""
+        """Write last.pt, the full checkpoint (collective: every rank's RNG state is gathered)."""
         rng = D.all_gather_objects(capture_rng_state(), self.dist)
         path = self.ckpt_dir / "last.pt"
         if self.dist.is_main:
@@ -268,11 +275,17 @@ class _Trainer:
                 path, model=self.model, config=config_to_dict(self.cfg),
                 class_names=self.cfg.class_names, optimizer=self.optimizer,
                 scheduler=self.scheduler, scaler=self.scaler,
-                progress={"epoch": epoch, "batch_in_epoch": batch_in_epoch, "step": step,
-                          "best_value": self.best_value, "world_size": self.dist.world_size,
-                          "steps_per_epoch": self.steps_per_epoch},
+                progress=self._progress(epoch, batch_in_epoch, step),
                 rng=rng, metrics=self.metrics,
             )
+        return path
+
+    def save_best(self, epoch: int, step: int) -> Path:
+        """Write best.pt: weights only (the model last.pt holds now, no training state)."""
+        path = self.ckpt_dir / "best.pt"
+        save_weights(path, model=self.model, config=config_to_dict(self.cfg),
+                     class_names=self.cfg.class_names,
+                     progress=self._progress(epoch, 0, step), metrics=self.metrics)
         return path
 
     def restore(self) -> tuple[int, int, int]:
@@ -281,6 +294,7 @@ class _Trainer:
         if not path.is_file():
             raise CheckpointError(f"--resume: nothing to resume, {path} does not exist")
         ckpt = load_checkpoint(path)  # CPU: RNG states must stay CPU tensors; load_state_dict moves the rest
+        check_resumable(ckpt, path)
         diff = _config_diff(ckpt["config"], config_to_dict(self.cfg))
         if diff:
             self.log.info("resuming with a changed config (the run will differ from an "
@@ -498,7 +512,7 @@ class _Trainer:
         self.save(epoch + 1, 0, step)
         if self.dist.is_main:
             if self.is_best:
-                atomic_copy(self.ckpt_dir / "last.pt", self.ckpt_dir / "best.pt")
+                self.save_best(epoch + 1, step)
             if tcfg.plot:
                 self.log.plot()
 
