@@ -311,6 +311,9 @@ def is_resumable(ckpt: dict) -> bool:
 
 def check_resumable(ckpt: dict, path: str | Path) -> None:
     """Raise CheckpointError unless ``ckpt`` is a full checkpoint (see :func:`is_resumable`)."""
+    if not is_resumable(ckpt) and ckpt.get("kind", KIND_FULL) == KIND_FULL:
+        raise CheckpointError(f"{path}: the checkpoint holds no optimiser state and cannot be "
+                              f"resumed")
     if not is_resumable(ckpt):
         raise CheckpointError(
             f"{path}: a weights-only checkpoint (like best.pt: model weights for detect/"
