@@ -233,7 +233,7 @@ def test_failed_resume_writes_nothing(tmp_path, monkeypatch, capsys, fault):
         expect = "does not match the model"
     else:
         last.write_bytes(last.read_bytes()[:5000])
-        expect = "cannot read the checkpoint"
+        expect = "not a readable parta2 checkpoint"
     capsys.readouterr()
     rc = _train(tmp_path, run, "train.epochs=2", "train.lr=0.02", resume=True)
     err = capsys.readouterr().err
