@@ -108,21 +108,11 @@ def gt_part_locations(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray
 
 
 def _read_frame(data_dir: Path, frame_id: str):
-    """``(points (N, 4), calib, image_size, gt objects)`` of one frame."""
-    from parta2.data.kitti import image_size, read_calib, read_label, read_velodyne
+    """``(points (N, 4), calib, image_size, gt objects without DontCare)`` of one frame."""
+    from parta2.data.kitti.frame import read_frame_files
 
-    where = f"frame {frame_id} ({data_dir})"
-    try:
-        points = read_velodyne(data_dir / "velodyne" / f"{frame_id}.bin")
-        calib = read_calib(data_dir / "calib" / f"{frame_id}.txt")
-        size = image_size(data_dir, frame_id)
-        label = data_dir / "label_2" / f"{frame_id}.txt"
-        objects = read_label(label) if label.is_file() else []
-    except FileNotFoundError as exc:
-        raise DataFormatError(f"{where}: missing file {exc.filename or exc}") from exc
-    except DataFormatError as exc:
-        raise DataFormatError(f"{where}: {exc}") from exc
-    return points, calib, size, [o for o in objects if o.type != "DontCare"]
+    points, calib, size, annos = read_frame_files(data_dir, frame_id)
+    return points, calib, size, [o for o in (annos or []) if o.type != "DontCare"]
 
 
 def _read_results(det_dir: Path, frame_id: str, calib):

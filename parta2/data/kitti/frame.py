@@ -39,6 +39,7 @@ __all__ = [
     "objects_to_lidar_boxes",
     "lidar_boxes_to_label_fields",
     "detections_to_kitti",
+    "read_frame_files",
     "load_raw_frame",
     "split_dir_and_ids",
     "kitti_difficulty",
@@ -138,6 +139,30 @@ def split_dir_and_ids(root: Path, split: str) -> tuple[Path, list[str]]:
     return data_dir, read_split(split_file)
 
 
+def read_frame_files(data_dir: Path, frame_id: str
+                     ) -> tuple[np.ndarray, Calibration, tuple[int, int], list[KittiObject] | None]:
+    """The files of one frame as they are: ``(points (N, 4) float32, calib, image size
+    (height, width), label objects)``; the labels are None without a ``label_2`` folder
+    (``testing``), and a missing label file inside one is an error.
+
+    Raises:
+        DataFormatError: a missing or malformed file, naming the frame and the file.
+    """
+    data_dir = Path(data_dir)
+    where = f"frame {frame_id} ({data_dir})"
+    try:
+        points = read_velodyne(data_dir / "velodyne" / f"{frame_id}.bin")
+        calib = read_calib(data_dir / "calib" / f"{frame_id}.txt")
+        size = image_size(data_dir, frame_id)
+        label_path = data_dir / "label_2" / f"{frame_id}.txt"
+        annos = read_label(label_path) if label_path.parent.is_dir() else None
+    except DataFormatError as exc:
+        raise DataFormatError(f"{where}: {exc}") from exc
+    except FileNotFoundError as exc:
+        raise DataFormatError(f"{where}: missing file {exc.filename or exc}") from exc
+    return points, calib, size, annos
+
+
 def load_raw_frame(
     data_dir: Path, frame_id: str, classes: Sequence[str], fov_crop: bool = True,
     point_cloud_range: Sequence[float] | None = None,
@@ -157,18 +182,8 @@ def load_raw_frame(
     Raises:
         DataFormatError: naming the frame.
     """
-    data_dir = Path(data_dir)
     where = f"frame {frame_id} ({data_dir})"
-    try:
-        points = read_velodyne(data_dir / "velodyne" / f"{frame_id}.bin")
-        calib = read_calib(data_dir / "calib" / f"{frame_id}.txt")
-        size = image_size(data_dir, frame_id)
-        label_path = data_dir / "label_2" / f"{frame_id}.txt"
-        annos = read_label(label_path) if label_path.parent.is_dir() else None
-    except DataFormatError as exc:
-        raise DataFormatError(f"{where}: {exc}") from exc
-    except FileNotFoundError as exc:
-        raise DataFormatError(f"{where}: missing file {exc.filename or exc}") from exc
+    points, calib, size, annos = read_frame_files(data_dir, frame_id)
     objects = [o for o in (annos or []) if o.type != "DontCare"]
     bad = [o for o in objects if not (np.isfinite(o.dimensions).all() and (o.dimensions > 0).all())]
     if bad:
