@@ -17,7 +17,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "engine"))
 
-from engine_toy import ToyModel, toy_components, toy_config  # noqa: E402
+from engine_toy import ToyModel, toy_checkpoint_in  # noqa: E402
 
 import parta2.cli as cli  # noqa: E402
 import parta2.engine.build as engine_build  # noqa: E402
@@ -29,12 +29,7 @@ from parta2.errors import Parta2Error  # noqa: E402
 
 @pytest.fixture(scope="module")
 def toy_checkpoint(tmp_path_factory) -> Path:
-    from parta2.engine.train import train
-
-    tmp = tmp_path_factory.mktemp("ck")
-    res = train(toy_config(["train.epochs=1"]), tmp, tmp / "run", components=toy_components(),
-                max_steps=2, progress=False)
-    return res.last_checkpoint
+    return toy_checkpoint_in(tmp_path_factory.mktemp("ck"))
 
 
 @pytest.fixture

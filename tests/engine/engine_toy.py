@@ -177,6 +177,15 @@ def toy_config(overrides: list[str] | None = None):
     return load_config(None, base + list(overrides or []))
 
 
+def toy_checkpoint_in(tmp: Path) -> Path:
+    """``last.pt`` of a 2-step toy run in ``tmp/run`` (for the detect / CLI tests)."""
+    from parta2.engine.train import train
+
+    res = train(toy_config(["train.epochs=1"]), tmp, tmp / "run", components=toy_components(),
+                max_steps=2, progress=False)
+    return res.last_checkpoint
+
+
 def ddp_worker(rank: int, world: int, init_file: str, data: str, run: str, overrides: list[str],
                max_steps: int) -> None:
     """One process of the distributed test: gloo group from a file, then train()."""

@@ -7,22 +7,18 @@ import json
 import numpy as np
 import pytest
 import torch
-from engine_toy import ToyModel, toy_components, toy_config
+from engine_toy import ToyModel, toy_checkpoint_in
 
 import parta2.engine.build as engine_build
 from parta2.cli import main
 from parta2.data.kitti import read_velodyne
 from parta2.data.pointcloud_io import write_pcd
 from parta2.engine.inference import Detector, DetectWarning
-from parta2.engine.train import train
 
 
 @pytest.fixture(scope="module")
 def toy_checkpoint(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("ck")
-    res = train(toy_config(["train.epochs=1"]), tmp, tmp / "run", components=toy_components(),
-                max_steps=2, progress=False)
-    return res.last_checkpoint
+    return toy_checkpoint_in(tmp_path_factory.mktemp("ck"))
 
 
 @pytest.fixture
