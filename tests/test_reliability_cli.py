@@ -115,7 +115,7 @@ def test_eval_json_to_a_directory(tmp_path, capsys):
     (det / "000000.txt").write_text(line + " 0.9\n")
     rc = main(["eval", "--gt", str(gt), "--det", str(det), "--json", str(js)])
     err = capsys.readouterr().err
-    assert rc in (1, 2) and "Traceback" not in err
+    assert rc == 2 and "Traceback" not in err
     assert str(js) in err and err.startswith("parta2 eval: error:")
 
 

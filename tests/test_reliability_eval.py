@@ -176,11 +176,11 @@ def test_json_path_checked_before_computing(folders, tmp_path, capsys):
     gt_dir, det_dir = folders
     (tmp_path / "adir").mkdir()
     rc, out, err = _eval(capsys, gt_dir, det_dir, "--json", str(tmp_path / "adir"))
-    assert rc == 1 and out == ""  # no table printed first
+    assert rc == 2 and out == ""  # a usage error, and no table printed first
     assert f"--json {tmp_path / 'adir'}: is a folder" in err
     (tmp_path / "afile").write_text("x")
     rc, out, err = _eval(capsys, gt_dir, det_dir, "--json", str(tmp_path / "afile" / "m.json"))
-    assert rc == 1 and out == "" and "is a file, not a folder" in err
+    assert rc == 2 and out == "" and "is a file, not a folder" in err
     rc, out, err = _eval(capsys, gt_dir, det_dir, "--json", str(tmp_path / "new" / "m.json"))
     assert rc == 0 and (tmp_path / "new" / "m.json").is_file()  # the parent is created
 

@@ -93,13 +93,13 @@ def _output_file(text: str, flag: str) -> Path:
     """``Path(text)`` after checking it can be written as a file (its parent is created)."""
     path = Path(text)
     if path.is_dir():
-        raise Parta2Error(f"{flag} {path}: is a folder; give a file path such as "
+        raise UsageError(f"{flag} {path}: is a folder; give a file path such as "
                           f"{path / 'metrics.json'}")
     parent = path.parent
     while not parent.exists():
         parent = parent.parent
     if not parent.is_dir():
-        raise Parta2Error(f"{flag} {path}: {parent} is a file, not a folder")
+        raise UsageError(f"{flag} {path}: {parent} is a file, not a folder")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
