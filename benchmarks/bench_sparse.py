@@ -15,7 +15,8 @@ conv_out SparseConv (3,1,1) stride (2,1,1) 64->128, decoder up-blocks 64-64-32-1
 block a SubM), BatchNorm1d + ReLU after every convolution.
 
 Each configuration runs in its own subprocess (so peak RSS is its own; with
-``GOMP_SPINCOUNT=20000`` unless the environment sets OpenMP waiting, see ``_omp_env``):
+``OMP_WAIT_POLICY=PASSIVE`` unless the environment sets OpenMP waiting, as the
+``parta2`` command does, see ``_omp_env``):
 parta2.sparse with ``--threads`` threads and spconv's CPU build with 1 thread
 (its only correct setting; it races with more). Forward is timed in eval mode
 under ``no_grad``; forward + backward in train mode with loss
@@ -39,6 +40,8 @@ from functools import partial
 
 import torch
 from torch import nn
+
+from parta2.machine import apply_openmp_policy
 
 # (z, y, x) voxels: z [-3, 1] m at 0.1 m (+1 as OpenPCDet), y [-40, 40], x [0, 70.4] at 0.05 m
 GRID = (41, 1600, 1408)
@@ -263,17 +266,13 @@ def run_config(backend: str, threads: int, runs: int, backward: bool = True) -> 
 
 
 def _omp_env() -> dict:
-    """OpenMP waiting for the children, unless the caller's environment chooses.
-
-    libgomp's default lets idle threads spin for ~300 000 iterations. On this shared 2-core
-    machine any other busy process then makes every parallel op wait for a descheduled,
-    spinning partner: 2-thread runs become 10-30x slower than 1-thread ones. A short spin
-    (``GOMP_SPINCOUNT=20000``) keeps back-to-back parallel ops fast and sleeps soon after
-    (measured at load ~2: forward 290-320 ms vs 8 s with the default, 500-570 ms with
-    ``OMP_WAIT_POLICY=PASSIVE``)."""
-    if "OMP_WAIT_POLICY" in os.environ or "GOMP_SPINCOUNT" in os.environ:
-        return {}
-    return {"GOMP_SPINCOUNT": "20000"}
+    """OpenMP waiting for the children: what the ``parta2`` command runs with
+    (``parta2.machine.apply_openmp_policy``: passive waiting unless the caller's environment
+    chooses), so the figures are a user's. libgomp's default spin made 2-thread runs beside a
+    busy process slower than 1 thread (forward 1468 vs 804 ms; ``GOMP_SPINCOUNT=20000``,
+    used here before, 2201 ms); passive waiting gives 853 ms (RESULTS.md notes)."""
+    env: dict[str, str] = dict(os.environ)
+    return apply_openmp_policy(env)
 
 
 def _omp_setting() -> str:

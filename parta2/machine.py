@@ -1,8 +1,11 @@
-"""What machine this is, for run records and benchmark reports."""
+"""What machine this is (for run records and benchmark reports), and the OpenMP policy the
+``parta2`` command runs with."""
 
 from __future__ import annotations
 
+import os
 import platform
+from collections.abc import MutableMapping
 from pathlib import Path
 
 
@@ -15,3 +18,28 @@ def cpu_name() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine() or "unknown"
+
+
+#: What the ``parta2`` command sets for OpenMP unless the environment already chooses.
+OPENMP_DEFAULTS = {"OMP_WAIT_POLICY": "PASSIVE"}
+_OPENMP_KEYS = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
+
+
+def apply_openmp_policy(environ: MutableMapping[str, str] | None = None) -> dict[str, str]:
+    """Set passive OpenMP waiting in ``environ`` (default ``os.environ``) unless it sets any
+    waiting variable itself; returns what was set. Must run before torch is imported: the
+    OpenMP runtime reads it once, when it starts.
+
+    Why: libgomp's default lets an idle thread spin, so beside any other busy process (a
+    second run, dataloader workers) a 2-thread op waits for a descheduled spinning partner.
+    Measured on a 2-core AMD EPYC (Zen 2) with one busy neighbour, 2 threads: the sparse UNet
+    forward 1468 ms with the default vs 853 ms passive (1 thread: 804 ms), ``iou_3d``
+    2000x2000 252 vs 93 ms (1 thread: 102 ms); on the quiet machine passive costs 0-11 %
+    (UNet forward 533 vs 570 ms, forward+backward 1244 vs 1268 ms; benchmarks/RESULTS.md).
+    """
+    env = os.environ if environ is None else environ
+    if any(k in env for k in _OPENMP_KEYS):
+        return {}
+    for key, value in OPENMP_DEFAULTS.items():
+        env[key] = value
+    return dict(OPENMP_DEFAULTS)
