@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from parta2.cli import main
-from parta2.machine import OPENMP_DEFAULTS, apply_openmp_policy, cpu_name
+from parta2.machine import OPENMP_DEFAULTS, apply_openmp_policy
 
 KEYS = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
 
@@ -32,7 +32,3 @@ def test_the_command_sets_it_before_torch_is_imported(monkeypatch):
     # the OpenMP runtime reads it when torch loads, so the command's import must not load torch
     code = "import sys, parta2.cli; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
-
-
-def test_cpu_name_is_a_string():
-    assert isinstance(cpu_name(), str) and cpu_name()

@@ -130,29 +130,11 @@ def cmd_eval(args) -> int:
     return 0
 
 
-def cmd_train(args) -> int:
-    train_main = _need("parta2.cli.train", "train_from_args")
-    return train_main(args)
-
-
-def cmd_evaluate(args) -> int:
-    evaluate_main = _need("parta2.cli.evaluate", "evaluate_from_args")
-    return evaluate_main(args)
-
-
-def cmd_detect(args) -> int:
-    detect_main = _need("parta2.cli.detect", "detect_from_args")
-    return detect_main(args)
-
-
-def cmd_viz(args) -> int:
-    viz_main = _need("parta2.cli.viz", "viz_from_args")
-    return viz_main(args)
-
-
-def cmd_ablate(args) -> int:
-    ablate_main = _need("parta2.cli.ablate", "ablate_from_args")
-    return ablate_main(args)
+def _command(module: str, name: str):
+    """A subcommand that lives in its own module: ``module.name(args)``, imported on use."""
+    def run(args) -> int:
+        return _need(module, name)(args)
+    return run
 
 
 def cmd_demo(args) -> int:
@@ -200,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
     s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set train.lr=0.003 (repeatable)")
-    s.set_defaults(func=cmd_train)
+    s.set_defaults(func=_command("parta2.cli.train", "train_from_args"))
 
     s = sub.add_parser("evaluate", help="run a checkpoint on a split: KITTI results + metrics.json")
     s.add_argument("--checkpoint", required=True)
@@ -208,7 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--split", default="val")
     s.add_argument("--out", required=True)
     s.add_argument("--device", default=None)
-    s.set_defaults(func=cmd_evaluate)
+    s.set_defaults(func=_command("parta2.cli.evaluate", "evaluate_from_args"))
 
     s = sub.add_parser("eval", help="the KITTI metric on label/result folders")
     s.add_argument("--gt", required=True, help="folder of KITTI label files")
@@ -228,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calib", default=None, help="KITTI calib file (for camera-frame labels)")
     s.add_argument("--format", choices=["kitti", "json"], default="kitti")
     s.add_argument("--device", default=None)
-    s.set_defaults(func=cmd_detect)
+    s.set_defaults(func=_command("parta2.cli.detect", "detect_from_args"))
 
     s = sub.add_parser("viz", help="BEV pictures and an interactive 3D HTML page")
     s.add_argument("--checkpoint", default=None)
@@ -240,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--html", action="store_true", help="also write interactive HTML pages")
     s.add_argument("--score-threshold", type=float, default=0.0,
                    help="draw only the detections scoring at least this (default 0: all)")
-    s.set_defaults(func=cmd_viz)
+    s.set_defaults(func=_command("parta2.cli.viz", "viz_from_args"))
 
     s = sub.add_parser("ablate", help="train the paper's ablation settings with equal budgets")
     s.add_argument("--data", required=True, help="KITTI-layout dataset root (e.g. from parta2 synth)")
@@ -252,7 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train every setting once per train.seed (e.g. 0,1): mean of paired "
                         "differences, runs/<setting>_seed<k> for the extra seeds")
     s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    s.set_defaults(func=cmd_ablate)
+    s.set_defaults(func=_command("parta2.cli.ablate", "ablate_from_args"))
 
     s = sub.add_parser("demo", help="synthesise data, train a small model, evaluate, draw")
     s.add_argument("--out", default="demo_out")

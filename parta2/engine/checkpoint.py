@@ -56,7 +56,6 @@ from __future__ import annotations
 import hashlib
 import os
 import random
-import shutil
 import tempfile
 import warnings
 from pathlib import Path
@@ -73,7 +72,6 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
     "atomic_save",
-    "atomic_copy",
     "save_checkpoint",
     "save_weights",
     "export_weights",
@@ -131,12 +129,6 @@ def _atomic_write(path: Path, write) -> None:
 def atomic_save(obj: Any, path: str | Path) -> None:
     """``torch.save(obj, path)``, atomically (temp file + fsync + rename + dir fsync)."""
     _atomic_write(Path(path), lambda f: torch.save(obj, f))
-
-
-def atomic_copy(src: str | Path, dst: str | Path) -> None:
-    """Copy a file atomically."""
-    with open(src, "rb") as fin:
-        _atomic_write(Path(dst), lambda f: shutil.copyfileobj(fin, f, 1 << 20))
 
 
 # --------------------------------------------------------------------------- RNG
@@ -316,14 +308,15 @@ def is_resumable(ckpt: dict) -> bool:
 
 def check_resumable(ckpt: dict, path: str | Path) -> None:
     """Raise CheckpointError unless ``ckpt`` is a full checkpoint (see :func:`is_resumable`)."""
-    if not is_resumable(ckpt) and ckpt.get("kind", KIND_FULL) == KIND_FULL:
+    if is_resumable(ckpt):
+        return
+    if ckpt.get("kind", KIND_FULL) == KIND_FULL:
         raise CheckpointError(f"{path}: the checkpoint holds no optimiser state and cannot be "
                               f"resumed")
-    if not is_resumable(ckpt):
-        raise CheckpointError(
-            f"{path}: a weights-only checkpoint (like best.pt: model weights for detect/"
-            f"evaluate, no optimiser, scheduler or RNG state) cannot be resumed; --resume "
-            f"needs the run's full checkpoint checkpoints/last.pt")
+    raise CheckpointError(
+        f"{path}: a weights-only checkpoint (like best.pt: model weights for detect/"
+        f"evaluate, no optimiser, scheduler or RNG state) cannot be resumed; --resume "
+        f"needs the run's full checkpoint checkpoints/last.pt")
 
 
 def _is_zip(path: Path) -> bool:
