@@ -19,6 +19,10 @@ Bx = 2 S / delta centre bins per axis, Bh heading bins.
 - :class:`BinCoder` (Part-A2-free): x, y of the centre as bin + residual in a
   search range S around the point, heading as 12 bins over 2 pi + residual,
   z and log sizes as residuals (w.r.t. the point's z and the class mean size).
+- :class:`PointResidualCoder` (OpenPCDet's Part-A2-free): one box per point as 8
+  residuals ``((x - x_p)/d, (y - y_p)/d, (z - z_p)/h_m, log(l/l_m), log(w/w_m),
+  log(h/h_m), cos(theta), sin(theta))`` w.r.t. the point and its class mean size
+  ``(l_m, w_m, h_m)``, ``d = sqrt(l_m^2 + w_m^2)``.
 - :func:`part_location_targets`: intra-object part locations in [0, 1]^3.
 """
 
@@ -38,6 +42,7 @@ __all__ = [
     "direction_targets",
     "BinCoder",
     "BinTargets",
+    "PointResidualCoder",
     "BinPredictions",
     "take_bin",
     "part_location_targets",
@@ -354,6 +359,34 @@ class BinCoder:
         z = points[:, 2] + p.z_res
         sizes = mean_sizes * torch.exp(p.size_res)
         return torch.cat([torch.stack([x, y, z], 1), sizes, heading[:, None]], dim=1)
+
+
+class PointResidualCoder:
+    """Per-point residual box coder (module docstring; OpenPCDet ``PointResidualCoder`` with
+    ``use_mean_size``). ``points`` (N, 3) LiDAR xyz, ``mean_sizes`` (N, 3) the class mean
+    (dx, dy, dz) of each row, codes (N, 8)."""
+
+    num_channels = 8
+
+    def encode(self, boxes: Tensor, points: Tensor, mean_sizes: Tensor) -> Tensor:
+        """GT boxes (N, 7) of the points (N, 3) -> codes (N, 8)."""
+        sizes = boxes[:, 3:6].clamp_min(_MIN_SIZE)
+        diag = torch.sqrt(mean_sizes[:, 0] ** 2 + mean_sizes[:, 1] ** 2)
+        xy = (boxes[:, :2] - points[:, :2]) / diag[:, None]
+        z = (boxes[:, 2:3] - points[:, 2:3]) / mean_sizes[:, 2:3]
+        heading = boxes[:, 6:7]
+        return torch.cat([xy, z, torch.log(sizes / mean_sizes), torch.cos(heading),
+                          torch.sin(heading)], dim=1)
+
+    def decode(self, codes: Tensor, points: Tensor, mean_sizes: Tensor) -> Tensor:
+        """Codes (N, 8) -> boxes (N, 7), heading ``atan2(sin, cos)`` in [-pi, pi]."""
+        _check_rows(codes, points.shape[0], self.num_channels, "PointResidualCoder.decode", "codes")
+        diag = torch.sqrt(mean_sizes[:, 0] ** 2 + mean_sizes[:, 1] ** 2)
+        xy = codes[:, :2] * diag[:, None] + points[:, :2]
+        z = codes[:, 2:3] * mean_sizes[:, 2:3] + points[:, 2:3]
+        sizes = torch.exp(codes[:, 3:6]) * mean_sizes
+        heading = torch.atan2(codes[:, 7:8], codes[:, 6:7])
+        return torch.cat([xy, z, sizes, heading], dim=1)
 
 
 def _check_rows(t: Tensor, n: int, cols: int, fn: str, name: str) -> None:

@@ -81,7 +81,7 @@ class AnchorHead(nn.Module):
         self.cfg = cfg
         self.class_cfgs = anchor_classes_for(cfg, class_names)
         self.num_classes = len(class_names)
-        self.anchor_cache = AnchorCache(self.class_cfgs)
+        self.anchor_cache = AnchorCache(self.class_cfgs, cfg.align_center)
         a = self.anchor_cache.num_per_location
         self.num_per_location = a
         self.coder = ResidualCoder()

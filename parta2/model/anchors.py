@@ -5,7 +5,7 @@ rotation (0 and 90°) of that class's size, standing on ``bottom_z``. Cell
 centres are used (the paper's "each pixel on the bird-view feature map has one
 anchor"; OpenPCDet's ``align_center: True``): the anchor of cell (i, j) sits at
 ``x0 + (j + 0.5) * (x1 - x0) / W8``, ``y0 + (i + 0.5) * (y1 - y0) / H8``. OpenPCDet's
-PartA2.yaml sets ``align_center: False`` instead, which spreads the W8 anchors of a row
+PartA2.yaml sets ``align_center: False`` instead (``anchor_head.align_center``), which spreads the W8 anchors of a row
 from ``x0`` to ``x1`` inclusive (stride ``(x1 - x0) / (W8 - 1)``): the grid stretched by
 half a cell outwards at both edges, exact only in the middle (docs/decisions.md).
 
@@ -46,15 +46,27 @@ class AnchorSet:
         return int(self.boxes.shape[0])
 
 
+def _centres(lo: float, hi: float, n: int, align_center: bool, device, dtype) -> Tensor:
+    """(n,) anchor centres along one axis (edge to edge: in float64, rounded once, as
+    OpenPCDet's ``torch.arange`` with a float step)."""
+    if align_center:
+        return lo + (torch.arange(n, device=device, dtype=dtype) + 0.5) * ((hi - lo) / n)
+    i = torch.arange(n, device=device, dtype=torch.float64)
+    return (lo + i * ((hi - lo) / max(n - 1, 1))).to(dtype)
+
+
 def generate_anchors(feature_shape: tuple[int, int],
                      point_cloud_range: tuple[float, float, float, float, float, float],
                      classes: list[AnchorClassConfig], device=None,
-                     dtype: torch.dtype = torch.float32) -> AnchorSet:
-    """Anchors of a (H8, W8) BEV map covering ``point_cloud_range``; class k = classes[k-1]."""
+                     dtype: torch.dtype = torch.float32, align_center: bool = True) -> AnchorSet:
+    """Anchors of a (H8, W8) BEV map covering ``point_cloud_range``; class k = classes[k-1].
+
+    ``align_center=False``: OpenPCDet's edge-to-edge spread (module docstring).
+    """
     h, w = (int(s) for s in feature_shape)
     x0, y0, _, x1, y1, _ = (float(v) for v in point_cloud_range)
-    xs = x0 + (torch.arange(w, device=device, dtype=dtype) + 0.5) * ((x1 - x0) / w)
-    ys = y0 + (torch.arange(h, device=device, dtype=dtype) + 0.5) * ((y1 - y0) / h)
+    xs = _centres(x0, x1, w, align_center, device, dtype)
+    ys = _centres(y0, y1, h, align_center, device, dtype)
     protos, labels = [], []
     for k, c in enumerate(classes, start=1):
         l, wd, ht = c.size
@@ -75,8 +87,9 @@ def generate_anchors(feature_shape: tuple[int, int],
 class AnchorCache:
     """Generates anchors once per (feature shape, range, device, dtype)."""
 
-    def __init__(self, classes: list[AnchorClassConfig]):
+    def __init__(self, classes: list[AnchorClassConfig], align_center: bool = True):
         self.classes = list(classes)
+        self.align_center = bool(align_center)
         self._cache: dict[tuple, AnchorSet] = {}
 
     @property
@@ -91,5 +104,5 @@ class AnchorCache:
             if len(self._cache) > 8:
                 self._cache.clear()
             self._cache[key] = generate_anchors(feature_shape, point_cloud_range, self.classes,
-                                                device, dtype)
+                                                device, dtype, self.align_center)
         return self._cache[key]

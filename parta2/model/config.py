@@ -192,6 +192,9 @@ class AnchorHeadConfig:
         smooth_l1_beta: smooth-L1 transition (OpenPCDet 1/9).
         code_weights: per-residual weights of the box loss.
         focal_alpha / focal_gamma: anchor classification focal loss.
+        align_center: anchors at the BEV cell centres (True; the paper's "each pixel ... has
+            one anchor") or, as OpenPCDet's PartA2.yaml (``align_center: False``), spread
+            from the range's first edge to its last, inclusive (stride ``(x1 - x0) / (W8 - 1)``).
     """
 
     anchors: list[AnchorClassConfig] = field(default_factory=_default_anchors)
@@ -204,6 +207,7 @@ class AnchorHeadConfig:
     code_weights: tuple[float, float, float, float, float, float, float] = (1.0,) * 7
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
+    align_center: bool = True
 
 
 @dataclass
@@ -238,6 +242,10 @@ class FreeHeadConfig:
         num_heading_bins: heading bins over 2 pi (12).
         mean_sizes: per-class mean (l, w, h), the size prior of the eq. reg_loss size residuals.
         smooth_l1_beta: smooth-L1 transition of the residual terms (PointRCNN 1.0).
+        coder: ``"bins"`` — the paper's bin-based boxes (eq. eqn:bin-based); ``"residual"`` —
+            OpenPCDet's ``PointResidualCoder`` (its ``PartA2_free.yaml``): 8 outputs per point,
+            centre offsets scaled by the class mean size's BEV diagonal (x, y) and height (z),
+            log size ratios, and the heading as (cos, sin); smooth-L1 on all 8 in training.
     """
 
     fc_channels: tuple[int, ...] = (256, 256)
@@ -246,6 +254,7 @@ class FreeHeadConfig:
     num_heading_bins: int = 12
     mean_sizes: list[ClassSizeConfig] = field(default_factory=_default_mean_sizes)
     smooth_l1_beta: float = 1.0
+    coder: Literal["bins", "residual"] = "bins"
 
 
 @dataclass
@@ -346,6 +355,20 @@ class RoIHeadConfig:
             0 disables).
         corner_loss_beta: smooth-L1 transition of the corner loss (OpenPCDet 1.0 m).
         code_weights: per-residual weights of the refinement loss (all 1).
+        pooled_part: the first 3 average-pooled channels: ``"part"`` the predicted part
+            locations, ``"canonical_xyz"`` the points' coordinates in the RoI frame (paper
+            Table 7 without part supervision), ``"lidar_xyz"`` their LiDAR coordinates as
+            they are (OpenPCDet's ``DISABLE_PART``, its Part-A2-free). ``None``: ``part``
+            with part supervision, ``canonical_xyz`` without.
+        empty_rois: when fewer than ``3`` RoI cells of the batch hold a point: ``"zeros"``
+            gives every RoI a zero feature volume (nothing to convolve); ``"dummy_sites"``
+            convolves one site per RoI at cell (0, 0, 0) with that cell's pooled values, as
+            OpenPCDet's ``fake_sparse_idx`` (its BatchNorm then gives the RoIs a non-zero,
+            constant feature).
+        multiclass_nms: final NMS per class (True) or over all classes at once
+            (OpenPCDet's post-processing).
+        wrap_heading: refined headings wrapped into [-pi, pi) (True) or left as decoded,
+            ``roi heading + residual`` (OpenPCDet).
     """
 
     pool_size: tuple[int, int, int] = (14, 14, 14)
@@ -382,6 +405,10 @@ class RoIHeadConfig:
     part_score_threshold: float = 0.3
     corner_loss_beta: float = 1.0
     code_weights: tuple[float, float, float, float, float, float, float] = (1.0,) * 7
+    pooled_part: Literal["part", "canonical_xyz", "lidar_xyz"] | None = None
+    empty_rois: Literal["zeros", "dummy_sites"] = "zeros"
+    multiclass_nms: bool = True
+    wrap_heading: bool = True
 
     def __post_init__(self) -> None:
         if self.aggregation != "fc" and self.downsample and any(
@@ -486,6 +513,10 @@ class ModelConfig:
             self.backbone.decoder_fusion = d["decoder_fusion"]
         if self.point_head.multiclass_seg is None:
             self.point_head.multiclass_seg = d["multiclass_seg"]
+        if self.roi_head.pooled_part is None:
+            self.roi_head.pooled_part = "part" if self.use_part_supervision else "canonical_xyz"
+        if self.roi_head.pooled_part == "part" and not self.use_part_supervision:
+            raise ValueError("roi_head.pooled_part 'part' needs use_part_supervision: true")
         for mode in (self.proposal.train, self.proposal.test):
             if mode.iou_threshold is None:
                 mode.iou_threshold = d["test_nms"]

@@ -20,6 +20,10 @@ Loss (paper eq. reg_loss, ``L_box``), on foreground points only, divided by
 The x and y terms count only for points whose box centre lies within the search
 range ``[-S, S)`` of them (``BinTargets.in_range``): the far end of a long object
 (a 10 m truck's bumper is 5 m from its centre) has no right centre bin.
+
+``free_head.coder: residual`` replaces the bins by OpenPCDet's ``PointResidualCoder``
+(:class:`~parta2.geometry.coders.PointResidualCoder`, 8 outputs per point; its Part-A2-free):
+the loss is then the smooth-L1 of the 8 codes of the foreground points over ``N_pos``.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from parta2.geometry.coders import BinCoder, take_bin
+from parta2.geometry.coders import BinCoder, PointResidualCoder, take_bin
 from parta2.model.backbone import UNetOutput
 from parta2.model.config import FreeHeadConfig, LossWeights
 from parta2.model.losses import smooth_l1, weighted_sum
@@ -55,7 +59,9 @@ class FreeHead(nn.Module):
     def __init__(self, in_channels: int, class_names: list[str], cfg: FreeHeadConfig):
         super().__init__()
         self.cfg = cfg
-        self.coder = BinCoder(cfg.loc_scope, cfg.loc_bin_size, cfg.num_heading_bins)
+        self.residual = cfg.coder == "residual"
+        self.coder = (PointResidualCoder() if self.residual else
+                      BinCoder(cfg.loc_scope, cfg.loc_bin_size, cfg.num_heading_bins))
         self.register_buffer("mean_sizes", torch.tensor(mean_sizes_for(cfg, class_names)),
                              persistent=False)  # (K, 3)
         self.box = make_mlp(in_channels, tuple(cfg.fc_channels), self.coder.num_channels)
@@ -70,8 +76,13 @@ class FreeHead(nn.Module):
         num_pos = targets.num_foreground
         if not bool(fg.any()):
             return preds.sum() * 0.0
-        p = self.coder.split(preds[fg])
         gt = targets.gt_boxes[fg]
+        if self.residual:
+            t = self.coder.encode(gt, points.coords[fg],
+                                  self.mean_sizes[targets.labels[fg] - 1].to(gt.dtype))
+            loss = smooth_l1(preds[fg], t.to(preds.dtype), self.cfg.smooth_l1_beta).sum(dim=1)
+            return weighted_sum(loss, torch.ones_like(loss), num_pos)
+        p = self.coder.split(preds[fg])
         t = self.coder.encode(points.coords[fg], gt, self.mean_sizes[targets.labels[fg] - 1].to(gt.dtype))
         beta = self.cfg.smooth_l1_beta
         centre = (
@@ -102,7 +113,11 @@ class FreeHead(nn.Module):
         probs = torch.sigmoid(points.seg_logits.detach().float())  # (P, K)
         scores, cls = probs.max(dim=1)
         coords = points.coords.detach().float()
-        boxes = self.coder.decode(coords, preds.detach().float(), self.mean_sizes[cls].to(coords.dtype))
+        sizes = self.mean_sizes[cls].to(coords.dtype)
+        if self.residual:
+            boxes = self.coder.decode(preds.detach().float(), coords[:, :3], sizes)
+        else:
+            boxes = self.coder.decode(coords, preds.detach().float(), sizes)
         return boxes, scores, cls + 1
 
 

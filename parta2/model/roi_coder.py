@@ -98,7 +98,10 @@ def decode_canonical(deltas: Tensor, rois: Tensor) -> Tensor:
     return _CODER.decode(deltas, canonical_anchors(rois))
 
 
-def decode_refinement(deltas: Tensor, rois: Tensor) -> Tensor:
-    """Residuals (N, 7) on RoIs (N, 7) -> refined LiDAR boxes (N, 7), heading in [-pi, pi)."""
+def decode_refinement(deltas: Tensor, rois: Tensor, wrap_heading: bool = True) -> Tensor:
+    """Residuals (N, 7) on RoIs (N, 7) -> refined LiDAR boxes (N, 7), heading wrapped into
+    [-pi, pi) (or, ``wrap_heading=False``, ``roi heading + residual`` as OpenPCDet)."""
     boxes = boxes_from_canonical(decode_canonical(deltas, rois), rois)
+    if not wrap_heading:
+        return boxes
     return torch.cat([boxes[:, :6], limit_period(boxes[:, 6:7])], dim=1)

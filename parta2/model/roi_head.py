@@ -58,7 +58,7 @@ import torch
 from torch import Tensor, nn
 
 from parta2 import sparse as sp
-from parta2.geometry import enlarge_boxes, nms_bev_multiclass, points_to_box_frame
+from parta2.geometry import enlarge_boxes, nms_bev, nms_bev_multiclass, points_to_box_frame
 from parta2.model.backbone import NormConfig, subm
 from parta2.model.config import LossWeights, ModelConfig, RoIHeadConfig
 from parta2.model.roi_coder import decode_refinement
@@ -114,7 +114,7 @@ def _check_sorted(roi_batch: Tensor) -> None:
 
 
 def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch_size: int,
-              cfg: RoIHeadConfig, use_part: bool) -> PooledRoIs:
+              cfg: RoIHeadConfig, pooled_part: str = "part") -> PooledRoIs:
     """RoI-aware pooling of the stage-I points of each RoI's frame.
 
     Args:
@@ -123,16 +123,18 @@ def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch
         pool_boxes: (R, 7) the boxes to pool in (the RoIs, or their fixed-size versions),
             sorted by frame.
         roi_batch: (R,) int64 frame of each RoI (non-decreasing).
+        pooled_part: what the first 3 averaged channels hold (``roi_head.pooled_part``):
+            ``"part"`` part locations, ``"canonical_xyz"`` / ``"lidar_xyz"`` the points'
+            coordinates in the RoI frame / the LiDAR frame.
     """
     _check_sorted(roi_batch)
+    if pooled_part not in ("part", "canonical_xyz", "lidar_xyz"):
+        raise ValueError(f"pooled_part must be 'part', 'canonical_xyz' or 'lidar_xyz', got {pooled_part!r}")
     size = tuple(int(n) for n in cfg.pool_size)
     seg = points.seg_scores.detach().unsqueeze(1)  # (P, 1)
-    if use_part:
-        part = points.part_locs.detach()
-        if cfg.part_score_threshold > 0:
-            part = part * (seg >= cfg.part_score_threshold).to(part.dtype)
-    else:
-        part = points.coords.detach()[:, :3]  # canonicalised after pooling
+    part = points.part_locs.detach() if pooled_part == "part" else points.coords.detach()[:, :3]
+    if pooled_part == "part" and cfg.part_score_threshold > 0:
+        part = part * (seg >= cfg.part_score_threshold).to(part.dtype)
     part_feats = torch.cat([part.to(seg.dtype), seg], dim=1)  # (P, 4)
     cap = cfg.pool_max_points_per_voxel
     parts, feats, occs = [], [], []
@@ -156,7 +158,7 @@ def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch
         return PooledRoIs(part_v, points.features.new_zeros(r, *size, c),
                           torch.zeros(r, *size, dtype=torch.bool, device=pool_boxes.device))
     part_v, feat_v, occ_v = torch.cat(parts), torch.cat(feats), torch.cat(occs)
-    if not use_part:  # cell-mean LiDAR xyz -> canonical xyz, empty cells stay 0
+    if pooled_part == "canonical_xyz":  # cell-mean LiDAR xyz -> canonical xyz, empty cells stay 0
         box = pool_boxes.to(part_v.dtype).view(r, 1, 1, 1, 7)
         canon = points_to_box_frame(part_v[..., :3], box)  # (R, X, Y, Z, 3)
         canon = canon * occ_v.unsqueeze(-1).to(canon.dtype)
@@ -198,18 +200,27 @@ class SparseAggregation(nn.Module):
         self.out_channels = int(cfg.post_pool_channels[-1]) if cfg.post_pool_channels else c
         self.out_shape = tuple(n // 2 for n in self.pool_size) if cfg.downsample else self.pool_size
         self.out_features = self.out_channels * math.prod(self.out_shape)
+        self.empty_rois = cfg.empty_rois
 
     def forward(self, pooled: PooledRoIs) -> Tensor:
-        """(R, F) flattened ``(R, C_out, X', Y', Z')`` volumes; RoIs without points are zeros."""
+        """(R, F) flattened ``(R, C_out, X', Y', Z')`` volumes.
+
+        Fewer than 3 occupied cells in the batch (``roi_head.empty_rois``): ``"zeros"`` gives
+        zero volumes when there is no site at all (or fewer than 2 in training, which
+        BatchNorm needs); ``"dummy_sites"`` convolves cell (0, 0, 0) of every RoI instead.
+        """
         occ = pooled.occupied
         r = occ.shape[0]
         idx = occ.nonzero()  # (U, 4) [roi, x, y, z]
-        # BatchNorm needs two sites in training; no site at all means nothing to convolve
-        if idx.shape[0] < (2 if self.training else 1):
+        if self.empty_rois == "dummy_sites" and idx.shape[0] < 3:
+            idx = torch.zeros(r, 4, dtype=idx.dtype, device=idx.device)
+            idx[:, 0] = torch.arange(r, device=idx.device)
+        elif idx.shape[0] < (2 if self.training else 1):
             zero = pooled.features.sum() * 0.0
             return pooled.features.new_zeros(r, self.out_features) + zero
-        x_part = sp.SparseTensor(pooled.part[occ], idx.int(), self.pool_size, r)
-        x_sem = x_part.replace_feature(pooled.features[occ])
+        at = tuple(idx.unbind(1))
+        x_part = sp.SparseTensor(pooled.part[at], idx.int(), self.pool_size, r)
+        x_sem = x_part.replace_feature(pooled.features[at])
         p, s = self.part(x_part), self.sem(x_sem)
         x = self.merge(p.replace_feature(torch.cat([p.features, s.features], dim=1)))
         if self.down is not None:
@@ -258,17 +269,17 @@ class RoIHead(nn.Module):
         aggregation: :class:`SparseAggregation` or :class:`FCAggregation`.
         class_names: label k is ``class_names[k - 1]``.
         class_sizes: (K, 3) mean (l, w, h) per class (fixed-size pooling only).
-        use_part: pool predicted part locations (True) or canonical coordinates.
+        pooled_part: what the averaged channels hold (``roi_head.pooled_part``).
         loss_weights: ``roi_score`` / ``roi_box`` / ``roi_corner`` weights.
     """
 
     def __init__(self, cfg: RoIHeadConfig, aggregation: nn.Module, class_names: list[str],
-                 class_sizes: list[tuple[float, float, float]], use_part: bool,
+                 class_sizes: list[tuple[float, float, float]], pooled_part: str,
                  loss_weights: LossWeights):
         super().__init__()
         self.cfg = cfg
         self.class_names = list(class_names)
-        self.use_part = use_part
+        self.pooled_part = pooled_part
         self.loss_weights = loss_weights
         self.register_buffer("class_sizes", torch.tensor(class_sizes, dtype=torch.float32),
                              persistent=False)  # (K, 3)
@@ -304,7 +315,7 @@ class RoIHead(nn.Module):
                 batch_size: int) -> RoIPredictions:
         """Score logits and residuals of R RoIs (R >= 1) sorted by frame."""
         pooled = pool_rois(points, self.pool_boxes(rois, roi_labels), roi_batch, batch_size,
-                           self.cfg, self.use_part)
+                           self.cfg, self.pooled_part)
         x = self.shared_fc(self.aggregation(pooled))  # (R, 512)
         score = self.score_out(self.score_fc(x)).squeeze(1)  # (R,)
         deltas = self.box_out(self.box_fc(x))  # (R, 7)
@@ -347,7 +358,7 @@ class RoIHead(nn.Module):
             boxes, scores = rois, rois.new_zeros(0)
         else:
             preds = self.predict(points, rois, labels, b_idx, batch.batch_size)
-            boxes = decode_refinement(preds.box_deltas.to(rois.dtype), rois)
+            boxes = decode_refinement(preds.box_deltas.to(rois.dtype), rois, self.cfg.wrap_heading)
             scores = torch.sigmoid(preds.score_logits.to(rois.dtype))
         return postprocess(boxes, scores, labels, b_idx, batch.batch_size, self.cfg,
                            self.class_names, batch.frame_ids)
@@ -357,7 +368,8 @@ class RoIHead(nn.Module):
 def postprocess(boxes: Tensor, scores: Tensor, labels: Tensor, batch_idx: Tensor, batch_size: int,
                 cfg: RoIHeadConfig, class_names: list[str], frame_ids: list[str] | None = None
                 ) -> list[Detections]:
-    """Final detections per frame: finite, score >= threshold, class-aware NMS, top-k.
+    """Final detections per frame: finite, score >= threshold, NMS (per class unless
+    ``cfg.multiclass_nms`` is off), top-k.
 
     Args:
         boxes: (R, 7) refined LiDAR boxes; scores: (R,); labels: (R,) int64 1..K;
@@ -371,8 +383,11 @@ def postprocess(boxes: Tensor, scores: Tensor, labels: Tensor, batch_idx: Tensor
     for b in range(batch_size):
         idx = torch.nonzero(ok & (batch_idx == b)).squeeze(1)
         if idx.numel():
-            keep = nms_bev_multiclass(boxes[idx], scores[idx], labels[idx], cfg.nms_threshold,
-                                      post_max=cfg.max_detections)
+            if cfg.multiclass_nms:
+                keep = nms_bev_multiclass(boxes[idx], scores[idx], labels[idx], cfg.nms_threshold,
+                                          post_max=cfg.max_detections)
+            else:
+                keep = nms_bev(boxes[idx], scores[idx], cfg.nms_threshold, post_max=cfg.max_detections)
             idx = idx[keep[: cfg.max_detections]]
         fid = frame_ids[b] if frame_ids and b < len(frame_ids) else ""
         dets.append(Detections(boxes=boxes[idx], scores=scores[idx], labels=labels[idx],
@@ -393,4 +408,4 @@ def build_roi_head(cfg: ModelConfig, class_names: list[str],
     else:
         raise ValueError(f"roi_head.aggregation must be 'paper', 'sparse_conv' or 'fc', "
                          f"got {rh.aggregation!r}")
-    return RoIHead(rh, agg, class_names, class_sizes, cfg.use_part_supervision, cfg.loss)
+    return RoIHead(rh, agg, class_names, class_sizes, str(rh.pooled_part), cfg.loss)

@@ -197,13 +197,13 @@ def test_pooling_channels_score_mask_and_canonical_coordinates():
                 out[k] = values[sel].mean(0)
         return out
 
-    pooled = pool_rois(pts, roi, batch0, 1, cfg, use_part=True)
+    pooled = pool_rois(pts, roi, batch0, 1, cfg, pooled_part="part")
     masked = pts.part_locs * (seg >= 0.3).unsqueeze(1)
     expect = cell_mean(torch.cat([masked, seg.unsqueeze(1)], 1))
     assert torch.allclose(pooled.part.reshape(64, 4), expect, atol=1e-5)
     assert pooled.occupied.reshape(64).sum() == torch.unique(lin).numel()
 
-    pooled = pool_rois(pts, roi, batch0, 1, cfg, use_part=False)
+    pooled = pool_rois(pts, roi, batch0, 1, cfg, pooled_part="canonical_xyz")
     canon = to_canonical(xyz, roi.expand(300, 7))
     expect = cell_mean(canon)
     assert torch.allclose(pooled.part.reshape(64, 4)[:, :3], expect, atol=1e-4)
@@ -214,10 +214,10 @@ def test_pooling_keeps_frames_apart():
     pts = _points(xyz, torch.ones(3), batch_idx=torch.tensor([0, 0, 1]))
     rois = torch.tensor([[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0]] * 2 + [[10.0, 0, 0, 2, 2, 2, 0]])
     pooled = pool_rois(pts, rois, torch.tensor([0, 1, 1]), 2, RoIHeadConfig(pool_size=(2, 2, 2)),
-                       use_part=True)
+                       pooled_part="part")
     assert pooled.occupied.reshape(3, -1).sum(1).tolist() == [1, 0, 1]
     with pytest.raises(ValueError, match="sorted"):
-        pool_rois(pts, rois, torch.tensor([1, 0, 1]), 2, RoIHeadConfig(), use_part=True)
+        pool_rois(pts, rois, torch.tensor([1, 0, 1]), 2, RoIHeadConfig(), pooled_part="part")
 
 
 def test_fixed_size_pooling_uses_the_class_mean_size():
@@ -246,9 +246,9 @@ def test_pool_extra_width_enlarges_the_pooled_box_not_the_roi():
                        seg_scores=torch.ones(2), part_locs=part)
     roi = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])
     cfg = RoIHeadConfig(pool_size=(2, 2, 2))
-    plain = pool_rois(pts, roi, torch.tensor([0]), 1, cfg, use_part=True)
+    plain = pool_rois(pts, roi, torch.tensor([0]), 1, cfg, pooled_part="part")
     wide = pool_rois(pts, model.roi_head.pool_boxes(roi, torch.tensor([1])), torch.tensor([0]), 1, cfg,
-                     use_part=True)
+                     pooled_part="part")
     assert int(plain.occupied.sum()) == 1 and int(wide.occupied.sum()) == 2
 
 
