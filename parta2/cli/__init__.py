@@ -137,6 +137,19 @@ def _command(module: str, name: str):
     return run
 
 
+def cmd_convert(args) -> int:
+    from parta2.engine.openpcdet import convert_openpcdet
+
+    out = Path(args.out)
+    if out.is_dir():
+        raise UsageError(f"--out {out} is a folder; give the file to write")
+    info = convert_openpcdet(args.checkpoint, out, args.config, args.overrides)
+    what = info.get("preset") or (args.config and Path(args.config).name)
+    extra = ", ".join(f"{k} {info[k]}" for k in ("epoch", "version") if k in info)
+    print(f"wrote {out} (OpenPCDet {what}{'; ' + extra if extra else ''})")
+    return 0
+
+
 def cmd_demo(args) -> int:
     demo_main = _need("parta2.engine.demo", "run_demo")
     return demo_main(Path(args.out), fast=args.fast)
@@ -235,6 +248,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "differences, runs/<setting>_seed<k> for the extra seeds")
     s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     s.set_defaults(func=_command("parta2.cli.ablate", "ablate_from_args"))
+
+    s = sub.add_parser("convert", help="convert a trained OpenPCDet Part-A2 checkpoint to parta2")
+    s.add_argument("checkpoint", help="OpenPCDet .pth (PartA2.yaml or PartA2_free.yaml model)")
+    s.add_argument("--from", dest="source", choices=["openpcdet"], default="openpcdet",
+                   help="the checkpoint's toolkit (openpcdet)")
+    s.add_argument("--config", default=None,
+                   help="parta2 config of the same architecture (default: the preset the "
+                        "checkpoint's keys name, configs/openpcdet_parta2*_kitti.yaml)")
+    s.add_argument("--out", required=True, help="parta2 weights checkpoint to write")
+    s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override (repeatable), e.g. model.roi_head.score_threshold=0.3")
+    s.set_defaults(func=cmd_convert)
 
     s = sub.add_parser("demo", help="synthesise data, train a small model, evaluate, draw")
     s.add_argument("--out", default="demo_out")

@@ -53,6 +53,19 @@ class Detector:
         model, cfg = model_from_checkpoint(path, device, **kwargs)
         return cls(model, cfg)
 
+    @classmethod
+    def from_openpcdet(cls, path: str | Path, config: str | Path | None = None,
+                       device: str | torch.device | None = None) -> Detector:
+        """A trained OpenPCDet Part-A2 checkpoint (``PartA2.yaml`` or ``PartA2_free.yaml``;
+        the preset is read from its keys unless ``config`` names one), converted on load
+        (:mod:`parta2.engine.openpcdet`)."""
+        from parta2.engine.distributed import pick_device
+        from parta2.engine.openpcdet import model_from_openpcdet
+
+        model, cfg, _ = model_from_openpcdet(path, config)
+        dev = pick_device(str(device) if device is not None else None)
+        return cls(model.to(dev), cfg)
+
     @property
     def class_names(self) -> list[str]:
         return self.cfg.class_names
