@@ -23,8 +23,9 @@ Targets (issue 8) on the 2-core CPU: inference <= 800 ms/frame, peak RSS <= 3 GB
 training <= 4 s/frame. The machine is shared: figures taken while others run are
 noisy (and torch with 2 threads on 2 busy cores can be slower than with 1).
 
-Usage: ``python benchmarks/bench_detector.py [--frames 3] [--steps 3] [--threads 1 2]
-[--set key=value ...]``.
+Usage: ``python benchmarks/bench_detector.py [--config CFG] [--frames 3] [--steps 3]
+[--threads 1 2] [--set key=value ...]`` (``--steps 0``: inference only; ``--config
+configs/openpcdet_parta2_kitti.yaml``: OpenPCDet's architecture, docs/openpcdet.md).
 """
 
 from __future__ import annotations
@@ -37,15 +38,19 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-import torch
+from parta2.machine import apply_openmp_policy
 
-from parta2.data.dataset import KittiDataset
-from parta2.data.pipeline import collate
-from parta2.data.synthetic import generate_dataset
-from parta2.engine.config import load_config
-from parta2.engine.train import build_optimizer
-from parta2.model import roi_head as roi_head_mod
-from parta2.model.builder import build_model
+apply_openmp_policy()  # before torch loads: what the parta2 command runs with
+
+import torch  # noqa: E402
+
+from parta2.data.dataset import KittiDataset  # noqa: E402
+from parta2.data.pipeline import collate  # noqa: E402
+from parta2.data.synthetic import generate_dataset  # noqa: E402
+from parta2.engine.config import load_config  # noqa: E402
+from parta2.engine.train import build_optimizer  # noqa: E402
+from parta2.model import roi_head as roi_head_mod  # noqa: E402
+from parta2.model.builder import build_model  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "parta2_anchor_kitti.yaml"
 TARGET_INFER_MS = 800.0
@@ -161,10 +166,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--frames", type=int, default=3, help="timed inference frames")
     ap.add_argument("--steps", type=int, default=2, help="timed training steps")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--config", default=str(CONFIG), help="run config (default: the paper's)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override, e.g. model.rpn.bf16_autocast=true")
     args = ap.parse_args(argv or [])
-    cfg = load_config(CONFIG, args.set)
+    cfg = load_config(args.config, args.set)
     cfg.data.sampler.enabled = False
     torch.manual_seed(0)
     model = build_model(cfg.model, cfg.data.classes)
@@ -191,15 +197,17 @@ def main(argv: list[str] | None = None) -> dict:
         result["infer_threads"] = best
         result["peak_rss_mb_inference"] = peak_rss_mb()
         torch.set_num_threads(best)
-        result.update(bench_training(model, train_ds, cfg, args.steps))
-        result["train_threads"] = best
+        if args.steps > 0:
+            result.update(bench_training(model, train_ds, cfg, args.steps))
+            result["train_threads"] = best
         torch.set_num_threads(threads_before)
     result["peak_rss_mb"] = peak_rss_mb()
     result["params_total_M"] = n_params / 1e6
     result["params_stage2_M"] = n_stage2 / 1e6
     result["meets_infer_target"] = result["infer_ms_per_frame"] <= TARGET_INFER_MS
     result["meets_rss_target"] = result["peak_rss_mb"] <= TARGET_RSS_MB
-    result["meets_train_target"] = result["train_s_per_frame"] <= TARGET_TRAIN_S_PER_FRAME
+    if "train_s_per_frame" in result:
+        result["meets_train_target"] = result["train_s_per_frame"] <= TARGET_TRAIN_S_PER_FRAME
     for k, v in result.items():
         print(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")
     return result

@@ -120,7 +120,7 @@ def test_voxeliser_gives_the_fixture_voxels():
                    d.max_voxels_test)
     ref_c = r["input.voxel_coords"].long()
     assert vox.coords.shape == ref_c.shape
-    nz, ny, nx = 40, 1600, 1408
+    ny, nx = 1600, 1408
 
     def order(c):
         return torch.argsort((c[:, 0] * ny + c[:, 1]) * nx + c[:, 2])
