@@ -236,7 +236,7 @@ def bench_rpn_variants(runs: int) -> dict:
     ref = None
     for name, cl, bf16 in (("fp32", False, False), ("channels_last", True, False), ("bf16", False, True),
                            ("channels_last_bf16", True, True)):
-        rpn.cfg.channels_last, rpn.cfg.bf16_autocast = cl, bf16
+        rpn.channels_last, rpn.bf16_autocast = cl, bf16
         if cl:
             rpn.to(memory_format=torch.channels_last)
         else:
@@ -247,7 +247,7 @@ def bench_rpn_variants(runs: int) -> dict:
         ref = y if ref is None else ref
         err = float((y - ref).abs().max() / ref.abs().max().clamp(min=1e-12))
         out[name] = {"ms": round(t * 1e3, 1), "max_rel_err_vs_fp32": round(err, 4)}
-    rpn.cfg.channels_last, rpn.cfg.bf16_autocast = False, False
+    rpn.channels_last, rpn.bf16_autocast = False, False
     return out
 
 

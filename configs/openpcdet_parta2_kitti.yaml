@@ -27,6 +27,7 @@ model:
     num_filters: [128, 256]
     upsample_strides: [1, 2]
     num_upsample_filters: [256, 256]
+    channels_last: true                # float32 as OpenPCDet; bf16_autocast: auto is faster on AMX CPUs
   point_head:
     gt_extra_width: [0.2, 0.2, 0.2]
   anchor_head:

@@ -25,13 +25,14 @@ model:
     num_filters: [128, 256]
     upsample_strides: [1, 2]
     num_upsample_filters: [256, 256]
-    # CPU only (bf16_autocast is ignored on CUDA): the 2D RPN in bf16, channels-last. On
-    # this project's 2-core AMX CPU (bench_detector): inference 1599 -> 693 ms/frame,
-    # training 5.9 -> 2.9 s/frame, and the same AP within noise on the demo model
-    # (benchmarks/RESULTS.md). Set both false on a CPU without AVX512-bf16 / AMX, where
-    # bf16 convolutions are emulated and slower than float32.
+    # CPU only (bf16_autocast is ignored on CUDA): the 2D RPN in bf16 where the CPU has native
+    # bf16 (AMX / AVX512-bf16, checked when the model is built: "auto"), float32 elsewhere.
+    # On this project's 2-core AMX CPU (bench_detector): inference 1599 -> 693 ms/frame,
+    # training 5.9 -> 2.9 s/frame, the same AP within noise on the demo model; on an AMD
+    # Zen 2 (AVX2 only) emulated bf16 made the RPN 29 s instead of 1.8 s, so "auto" keeps it
+    # float32 there. channels_last: 1.8 vs 2.1 s float32 on the Zen 2 (benchmarks/RESULTS.md).
     channels_last: true
-    bf16_autocast: true
+    bf16_autocast: auto
     # Recompute the RPN blocks in the backward pass: peak training memory 3.2 -> 2.6 GB for
     # ~10 % more time per step (3.1 s/frame). Set false where memory is plentiful.
     checkpoint: true

@@ -20,6 +20,33 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+def cpu_flags(cpuinfo: str | None = None) -> frozenset[str]:
+    """The CPU's feature flags (``/proc/cpuinfo``'s first "flags" line; empty where unknown).
+    ``cpuinfo``: the text to parse instead of the file (tests)."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return frozenset()
+    for line in cpuinfo.splitlines():
+        if line.startswith(("flags", "Features")):
+            return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
+
+
+#: x86 flags of native bfloat16 dot products: AMX (Intel Sapphire Rapids and later) and
+#: AVX512-BF16 (Intel Cooper Lake, AMD Zen 4 and later).
+BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def has_native_bf16(flags: frozenset[str] | None = None) -> bool:
+    """Whether the CPU computes bfloat16 dot products natively (:data:`BF16_FLAGS`). Without
+    them oneDNN emulates bf16 convolutions, slower than float32: measured on an AMD EPYC Zen 2
+    (AVX2 only) the KITTI RPN in bf16 took longer than in float32 (benchmarks/RESULTS.md)."""
+    flags = cpu_flags() if flags is None else flags
+    return any(f in flags for f in BF16_FLAGS)
+
+
 #: What the ``parta2`` command sets for OpenMP unless the environment already chooses.
 OPENMP_DEFAULTS = {"OMP_WAIT_POLICY": "PASSIVE"}
 _OPENMP_KEYS = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")

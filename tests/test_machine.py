@@ -1,4 +1,5 @@
-"""parta2.machine: the OpenMP waiting policy the ``parta2`` command runs with."""
+"""parta2.machine: the OpenMP waiting policy the ``parta2`` command runs with, and the CPU's
+native bf16 (the RPN's ``bf16_autocast: auto``)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import sys
 import pytest
 
 from parta2.cli import main
-from parta2.machine import OPENMP_DEFAULTS, apply_openmp_policy
+from parta2.machine import OPENMP_DEFAULTS, apply_openmp_policy, cpu_flags, has_native_bf16
 
 KEYS = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
 
@@ -32,3 +33,50 @@ def test_the_command_sets_it_before_torch_is_imported(monkeypatch):
     # the OpenMP runtime reads it when torch loads, so the command's import must not load torch
     code = "import sys, parta2.cli; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+ZEN2 = "processor\t: 0\nflags\t\t: fpu sse sse2 avx avx2 fma\n"
+SAPPHIRE = "flags\t\t: avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n"
+ZEN4 = "flags\t\t: avx2 avx512f avx512bw avx512_bf16\n"
+
+
+def test_native_bf16_from_the_cpu_flags():
+    assert cpu_flags(ZEN2) == frozenset({"fpu", "sse", "sse2", "avx", "avx2", "fma"})
+    assert not has_native_bf16(cpu_flags(ZEN2))
+    assert has_native_bf16(cpu_flags(SAPPHIRE)) and has_native_bf16(cpu_flags(ZEN4))
+    assert cpu_flags("") == frozenset() and not has_native_bf16(frozenset())
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_rpn_auto_precision_follows_the_cpu(monkeypatch, native):
+    """``bf16_autocast: auto`` resolves by the CPU at build time; an explicit true/false is
+    kept whatever the CPU."""
+    import torch
+
+    from parta2.model import backbone
+    from parta2.model.config import RPNConfig
+
+    monkeypatch.setattr(backbone, "has_native_bf16", lambda: native)
+    small = dict(layer_nums=(1, 1), num_filters=(8, 16), num_upsample_filters=(8, 8))
+    auto = backbone.RPNBackbone2D(6, RPNConfig(**small, bf16_autocast="auto"))
+    assert auto.bf16_autocast == native
+    assert backbone.RPNBackbone2D(6, RPNConfig(**small, bf16_autocast=True)).bf16_autocast
+    torch.manual_seed(0)
+    plain = backbone.RPNBackbone2D(6, RPNConfig(**small)).eval()
+    auto.load_state_dict(plain.state_dict())
+    x = torch.randn(1, 6, 8, 10)
+    with torch.no_grad():
+        a, p = auto.eval()(x), plain(x)
+    if native:  # bf16 inside: equal within bf16 rounding
+        torch.testing.assert_close(a, p, rtol=0.05, atol=0.05 * float(p.abs().max()))
+    else:  # the float32 path itself
+        assert torch.equal(a, p)
+
+
+def test_auto_is_a_config_value_and_others_are_refused():
+    from parta2.config import ConfigError, from_dict
+    from parta2.model.config import RPNConfig
+
+    assert from_dict(RPNConfig, {"bf16_autocast": "auto"}).bf16_autocast == "auto"
+    with pytest.raises(ConfigError, match="bf16_autocast"):
+        from_dict(RPNConfig, {"bf16_autocast": "fast"})

@@ -30,6 +30,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from parta2 import sparse as sp
+from parta2.machine import has_native_bf16
 from parta2.model.config import BackboneConfig, RPNConfig
 
 __all__ = [
@@ -311,13 +312,18 @@ class RPNBackbone2D(nn.Module):
             ))
             c_in = width
         self.out_channels = sum(cfg.num_upsample_filters)
+        #: ``cfg.bf16_autocast`` resolved when built: ``"auto"`` follows the CPU
+        #: (:func:`parta2.machine.has_native_bf16`)
+        self.bf16_autocast = (has_native_bf16() if cfg.bf16_autocast == "auto"
+                              else bool(cfg.bf16_autocast))
+        self.channels_last = bool(cfg.channels_last)
 
     def forward(self, bev: Tensor) -> Tensor:
         """(B, C, H8, W8) -> (B, 512, H8, W8) in the dtype of ``bev`` (bf16 autocast inside if
         configured; channels_last memory format with ``channels_last``)."""
-        if self.cfg.channels_last:
+        if self.channels_last:
             bev = bev.contiguous(memory_format=torch.channels_last)
-        bf16 = self.cfg.bf16_autocast and bev.device.type == "cpu"
+        bf16 = self.bf16_autocast and bev.device.type == "cpu"
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             ups = []
             x = bev

@@ -105,7 +105,10 @@ class RPNConfig:
         channels_last: run the 2D convs in ``torch.channels_last`` layout.
         bf16_autocast: on the CPU, run the 2D RPN under bf16 autocast (fast on CPUs
             with AMX / AVX512-bf16, slow without; outputs come back in the input's dtype).
-            Ignored on CUDA, where the run's own AMP setting (``train.amp``) applies.
+            ``"auto"``: only on a CPU with native bf16 dot products, checked when the model is
+            built (:func:`parta2.machine.has_native_bf16`), float32 elsewhere — on an AMD Zen 2
+            (AVX2) the KITTI RPN took 29 s in emulated bf16 against 1.8 s in float32. Ignored on CUDA,
+            where the run's own AMP setting (``train.amp``) applies.
         checkpoint: in training, keep only each block's output and recompute the
             block's convolutions in the backward pass (``torch.utils.checkpoint``):
             less peak memory for one more RPN forward. BatchNorm running statistics
@@ -118,7 +121,7 @@ class RPNConfig:
     upsample_strides: tuple[int, int] = (1, 2)
     num_upsample_filters: tuple[int, int] = (256, 256)
     channels_last: bool = False
-    bf16_autocast: bool = False
+    bf16_autocast: bool | Literal["auto"] = False
     checkpoint: bool = False
 
 

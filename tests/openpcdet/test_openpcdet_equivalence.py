@@ -40,11 +40,16 @@ def close(ours: torch.Tensor, ref: torch.Tensor, what: str) -> None:
                                msg=lambda m: f"{what}: {m}")
 
 
-def as_set(boxes: torch.Tensor) -> torch.Tensor:
-    """(K, 7) boxes sorted by (x, y, z) rounded to 1 mm, then exact x."""
-    b = boxes.reshape(-1, 7).double()
-    key = torch.round(b[:, 0] * 1000) * 1e12 + torch.round(b[:, 1] * 1000 + 1e5) * 1e3 + b[:, 2]
-    return b[torch.argsort(key)]
+def close_as_sets(ours: torch.Tensor, ref: torch.Tensor, what: str) -> None:
+    """Boxes (..., 7) equal as sets: each reference box is paired with the nearest of ours
+    (largest coordinate difference); the pairing must be one-to-one, then :func:`close`."""
+    a, b = ours.reshape(-1, 7).double(), ref.reshape(-1, 7).double()
+    assert a.shape == b.shape, f"{what}: {a.shape[0]} boxes vs {b.shape[0]}"
+    if a.shape[0] == 0:
+        return
+    nearest = (a[:, None, :] - b[None, :, :]).abs().amax(dim=2).argmin(dim=0)  # (K,) into ours
+    assert nearest.unique().numel() == a.shape[0], f"{what}: the boxes do not pair one-to-one"
+    close(a[nearest], b, what)
 
 
 def _inputs():
@@ -176,15 +181,14 @@ def test_anchor_proposals_and_empty_roi_fallback(anchor):
     """The 100 natural RoIs (as a set: the reference scores tie) lie in empty space, so the
     RoI head convolves one dummy site per RoI (OpenPCDet ``fake_sparse_idx``): 100 equal rows."""
     rec, ref = anchor[0], REDUCED["anchor"]
-    close(as_set(rec["roi_head.rois"]), as_set(ref["roi_head.rois"]), "RoIs")
+    close_as_sets(rec["roi_head.rois"], ref["roi_head.rois"], "RoIs")
     assert torch.equal(rec["roi_head.roi_labels"].sort().values, ref["roi_head.roi_labels"].sort().values)
     assert not bool(rec["roi_head.occupied"].any())
     for k in ("roi_head.shared_feature", "roi_head.rcnn_cls", "roi_head.rcnn_reg",
               "roi_head.batch_cls_preds"):
         close(rec[k], ref[k], k)  # every row equal, so the RoI order does not matter
-    close(as_set(rec["roi_head.batch_box_preds"]), as_set(ref["roi_head.batch_box_preds"]),
-          "refined boxes")
-    close(as_set(rec["final.pred_boxes"]), as_set(ref["final.pred_boxes"]), "final boxes")
+    close_as_sets(rec["roi_head.batch_box_preds"], ref["roi_head.batch_box_preds"], "refined boxes")
+    close_as_sets(rec["final.pred_boxes"], ref["final.pred_boxes"], "final boxes")
     close(rec["final.pred_scores"].sort().values, ref["final.pred_scores"].sort().values, "final scores")
 
 
@@ -227,7 +231,7 @@ def test_free_proposals_pooling_rcnn_and_finals(free):
     for k in ("roi_head.shared_feature", "roi_head.rcnn_cls", "roi_head.rcnn_reg",
               "roi_head.batch_cls_preds", "roi_head.batch_box_preds"):
         close(rec[k], ref[k], k)
-    close(as_set(rec["final.pred_boxes"]), as_set(ref["final.pred_boxes"]), "final boxes")
+    close_as_sets(rec["final.pred_boxes"], ref["final.pred_boxes"], "final boxes")
     close(rec["final.pred_scores"], ref["final.pred_scores"], "final scores")
     assert torch.equal(rec["final.pred_labels"], ref["final.pred_labels"])
 
@@ -263,7 +267,7 @@ def _check_full(rec: dict, ref: dict, sets: set[str]) -> int:
             rows = torch.tensor([lookup[tuple(r)] for r in ref_idx.int().tolist()])
             close(ours[rows], v, k)
         elif k in sets and v.is_floating_point() and v.shape[-1] == 7:
-            close(as_set(ours), as_set(v), k)
+            close_as_sets(ours, v, k)
         elif k in sets:
             assert torch.equal(ours.reshape(-1).sort().values.double(), v.reshape(-1).sort().values.double()), k
         elif v.is_floating_point():
