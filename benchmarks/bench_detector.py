@@ -109,7 +109,13 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
-def bench_inference(model, dataset, cfg, frames: int, timer: ModuleTimer) -> dict:
+def _sync(device: torch.device) -> None:
+    if device is not None and device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def bench_inference(model, dataset, cfg, frames: int, timer: ModuleTimer,
+                    device: torch.device | None = None) -> dict:
     model.eval()
     totals, parts, dets, rois, voxels = [], defaultdict(list), [], [], []
     for i in range(frames + 1):  # the first one warms up
@@ -117,10 +123,12 @@ def bench_inference(model, dataset, cfg, frames: int, timer: ModuleTimer) -> dic
         t0 = time.perf_counter()
         frame = dataset[i % len(dataset)]
         t1 = time.perf_counter()
-        batch = collate([frame], cfg.data, training=False)
+        batch = collate([frame], cfg.data, training=False).to(device or "cpu")
+        _sync(device)
         t2 = time.perf_counter()
         with torch.no_grad():
             out = model(batch)
+        _sync(device)
         t3 = time.perf_counter()
         if i == 0:
             continue
@@ -143,18 +151,22 @@ def bench_inference(model, dataset, cfg, frames: int, timer: ModuleTimer) -> dic
     return res
 
 
-def bench_training(model, dataset, cfg, steps: int) -> dict:
+def bench_training(model, dataset, cfg, steps: int,
+                   device: torch.device | None = None) -> dict:
     model.train()
     opt = build_optimizer(model, cfg.train)  # the trainer's (fused Adam where torch has it)
     times = []
     for s in range(steps + 1):
         frames = [dataset[(2 * s) % len(dataset)], dataset[(2 * s + 1) % len(dataset)]]
-        batch = collate(frames, cfg.data, training=True, generator=torch.Generator().manual_seed(s))
+        batch = collate(frames, cfg.data, training=True,
+                        generator=torch.Generator().manual_seed(s)).to(device or "cpu")
+        _sync(device)
         t = time.perf_counter()
         losses = model(batch)
         opt.zero_grad(set_to_none=True)
         losses.total.backward()
         opt.step()
+        _sync(device)
         if s:
             times.append(time.perf_counter() - t)
     step = statistics.median(times)
@@ -167,13 +179,15 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--steps", type=int, default=2, help="timed training steps")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--config", default=str(CONFIG), help="run config (default: the paper's)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda (the timings synchronise)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override, e.g. model.rpn.bf16_autocast=true")
     args = ap.parse_args(argv or [])
     cfg = load_config(args.config, args.set)
     cfg.data.sampler.enabled = False
     torch.manual_seed(0)
-    model = build_model(cfg.model, cfg.data.classes)
+    device = torch.device(args.device)
+    model = build_model(cfg.model, cfg.data.classes).to(device)
     timer = instrument(model)
     n_params = sum(p.numel() for p in model.parameters())
     n_stage2 = sum(p.numel() for p in model.roi_head.parameters())
@@ -188,7 +202,7 @@ def main(argv: list[str] | None = None) -> dict:
         per_threads = {}
         for n in args.threads:
             torch.set_num_threads(n)
-            r = per_threads[n] = bench_inference(model, eval_ds, cfg, args.frames, timer)
+            r = per_threads[n] = bench_inference(model, eval_ds, cfg, args.frames, timer, device)
             print(f"inference, {n} thread(s): " + ", ".join(
                 f"{k}={v:.0f}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items()))
             result[f"infer_ms_per_frame_t{n}"] = r["infer_ms_per_frame"]
@@ -198,10 +212,12 @@ def main(argv: list[str] | None = None) -> dict:
         result["peak_rss_mb_inference"] = peak_rss_mb()
         torch.set_num_threads(best)
         if args.steps > 0:
-            result.update(bench_training(model, train_ds, cfg, args.steps))
+            result.update(bench_training(model, train_ds, cfg, args.steps, device))
             result["train_threads"] = best
         torch.set_num_threads(threads_before)
     result["peak_rss_mb"] = peak_rss_mb()
+    if device.type == "cuda":
+        result["peak_cuda_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
     result["params_total_M"] = n_params / 1e6
     result["params_stage2_M"] = n_stage2 / 1e6
     result["meets_infer_target"] = result["infer_ms_per_frame"] <= TARGET_INFER_MS
