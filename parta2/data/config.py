@@ -121,6 +121,22 @@ class DataConfig:
             outside ``point_cloud_range`` (OpenPCDet ``mask_boxes_outside_range``).
         min_points_in_gt: in training drop GT boxes with fewer points inside
             (after cropping); 0 keeps every box (OpenPCDet keeps them).
+        format: the dataset layout: ``kitti`` (``training/velodyne``, ``label_2``,
+            ``calib``), ``custom`` (camera-free: ``points/``, ``labels/`` in the LiDAR
+            frame; ``parta2.data.custom``) or ``auto`` (``custom`` when the root has
+            ``points/`` and no ``training/``, else ``kitti``).
+        point_dims: float32 values per point of a ``.bin`` file (x, y, z, intensity
+            first; the rest ignored): KITTI 4, nuScenes ``.pcd.bin`` 5. ``None``: 4,
+            and a file whose size is no multiple of 16 bytes or whose 4th values are
+            negative (not intensities) is refused, naming ``data.point_dims`` /
+            ``--point-dims``: the count is never guessed from the file size.
+        intensity_max: the sensor's full-scale intensity; intensities are divided by
+            it so the model sees 0-1 (KITTI 1, nuScenes and most sensors 255). A frame
+            with an intensity above it is refused, naming this key; 0: the sensor has
+            no usable intensity, every intensity is set to 0.
+        ignore_classes: ``custom`` layout: label classes that are not targets (their
+            boxes are obstacles for GT sampling, their points stay). Any other label
+            class outside ``classes`` is an error naming it and its file and line.
         skip_bad_frames: a malformed frame (corrupt .bin, bad label, NaN
             points, zero-size box, no point in range) is skipped with a
             warning instead of raising ``DataFormatError``.
@@ -141,6 +157,10 @@ class DataConfig:
     fov_crop: bool = True
     filter_gt_outside_range: bool = True
     min_points_in_gt: int = 0
+    format: Literal["auto", "kitti", "custom"] = "auto"
+    point_dims: int | None = None
+    intensity_max: float = 1.0
+    ignore_classes: list[str] = field(default_factory=list)
     skip_bad_frames: bool = False
     seed: int = 0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -158,6 +178,14 @@ class DataConfig:
             raise ValueError("max_points_per_voxel must be >= 1")
         if self.max_voxels_train < 1 or self.max_voxels_test < 1:
             raise ValueError("max_voxels_train/max_voxels_test must be >= 1")
+        if self.point_dims is not None and self.point_dims < 3:
+            raise ValueError(f"point_dims must be >= 3 (x, y, z first), got {self.point_dims}")
+        if not self.intensity_max >= 0:
+            raise ValueError(f"intensity_max must be >= 0 (0: no intensity), got "
+                             f"{self.intensity_max}")
+        both = sorted(set(self.classes) & set(self.ignore_classes))
+        if both:
+            raise ValueError(f"ignore_classes names target classes: {both}")
 
     def max_voxels(self, training: bool) -> int:
         """The voxel cap of the mode."""

@@ -36,8 +36,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from parta2.data.config import DEFAULT_CLASSES, SamplerConfig
-from parta2.data.kitti.frame import load_raw_frame, split_dir_and_ids
+from parta2.data.config import DEFAULT_CLASSES, DataConfig, SamplerConfig
+from parta2.data.layouts import FrameSource
+from parta2.data.pointcloud_io import intensity_rule
 from parta2.data.pipeline import box_owner
 from parta2.errors import DataFormatError
 from parta2.geometry import box_frame_to_points, points_in_boxes_pairs, points_to_box_frame
@@ -146,6 +147,7 @@ def build_database(
     classes: Sequence[str] | None = None,
     progress: bool = True,
     skip_bad_frames: bool = False,
+    cfg: DataConfig | None = None,
 ) -> str:
     """Extract every labelled object of ``classes`` in ``split`` into ``ROOT/gt_database``.
 
@@ -158,14 +160,23 @@ def build_database(
         classes: object types to store (default Car, Pedestrian, Cyclist).
         progress: show a tqdm progress bar.
         skip_bad_frames: warn and skip a malformed frame instead of raising.
+        cfg: the data config: the layout (``format``), ``point_dims``, ``intensity_max``,
+            ``ignore_classes`` (default ``DataConfig()``; its ``classes`` are not used).
     Returns:
-        A one-line summary (objects per class, frames, where).
+        A one-line summary (objects per class, frames, where; for the camera-free layout
+        or an intensity rule other than KITTI's, the layout and the rule).
     Raises:
         DataFormatError: a malformed frame (named), unless ``skip_bad_frames``.
     """
     root = Path(root)
     classes = list(classes) if classes else list(DEFAULT_CLASSES)
-    data_dir, ids = split_dir_and_ids(root, split)
+    cfg = cfg if cfg is not None else DataConfig(fov_crop=False)
+    if cfg.fov_crop:  # the database takes objects from the whole cloud, either layout
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, fov_crop=False)
+    source = FrameSource.open(root, split, cfg, classes)
+    ids = source.frame_ids
     db_dir = root / "gt_database"
     db_dir.mkdir(parents=True, exist_ok=True)
     stale_files, stale_bytes = clean_stale_temporaries(db_dir)
@@ -173,8 +184,7 @@ def build_database(
     tmp_points = points_path.with_name(f"{points_path.name}.{os.getpid()}.tmp")
     tmp_index = index_path.with_name(f"{index_path.name}.{os.getpid()}.tmp")
     try:
-        objects, offset, skipped = _extract(
-            data_dir, ids, split, classes, progress, skip_bad_frames, tmp_points)
+        objects, offset, skipped = _extract(source, progress, skip_bad_frames, tmp_points)
         index = {
             "version": DB_VERSION,
             "split": split,
@@ -194,27 +204,32 @@ def build_database(
     extra = f", {skipped} bad frames skipped" if skipped else ""
     stale = (f"; removed {stale_files} stale temporary file(s) of an interrupted prepare "
              f"({_format_bytes(stale_bytes)})") if stale_files else ""
+    layout = ""
+    if source.format == "custom" or cfg.intensity_max != 1 or cfg.point_dims is not None:
+        dims = f"{cfg.point_dims} values per .bin point" if cfg.point_dims else "4 per .bin point"
+        layout = f" [{source.format} layout; {dims}; {intensity_rule(cfg.intensity_max)}]"
     return (
         f"gt database: {len(objects)} objects ({listed}) from {len(ids) - skipped} {split} "
-        f"frames{extra}, {offset} points -> {db_dir}{stale}"
+        f"frames{extra}, {offset} points -> {db_dir}{stale}{layout}"
     )
 
 
-def _extract(data_dir, ids, split, classes, progress, skip_bad_frames, tmp_points
+def _extract(source: FrameSource, progress, skip_bad_frames, tmp_points
              ) -> tuple[list[dict], int, int]:
     """Write every object's box-frame points to ``tmp_points``; (index entries, points, skipped)."""
-    iterator = ids
+    iterator = range(len(source.frame_ids))
     if progress:
         from tqdm import tqdm
 
-        iterator = tqdm(ids, desc=f"gt database ({split})", unit="frame")
+        iterator = tqdm(iterator, desc=f"gt database ({source.split})", unit="frame")
     objects: list[dict] = []
     offset = 0
     skipped = 0
     with open(tmp_points, "wb") as out:
-        for frame_id in iterator:
+        for index in iterator:
+            frame_id = source.frame_ids[index]
             try:
-                frame, _ = load_raw_frame(data_dir, frame_id, classes, fov_crop=False)
+                frame, _ = source.load(index, fov_crop=False)
             except DataFormatError as exc:
                 if not skip_bad_frames:
                     raise

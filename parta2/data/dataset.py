@@ -42,7 +42,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from parta2.data.augment import augment_frame
 from parta2.data.config import DataConfig
 from parta2.data.database import GTSampler
-from parta2.data.kitti.frame import load_raw_frame, split_dir_and_ids
+from parta2.data.layouts import FrameSource
 from parta2.data.pipeline import box_owner, collate, crop_frame
 from parta2.errors import DataFormatError
 from parta2.structures import Batch, Frame
@@ -58,8 +58,13 @@ __all__ = [
 class KittiDataset(Dataset):
     """A KITTI-layout split as :class:`~parta2.structures.Frame` s (see the module doc).
 
+    Either layout (``cfg.format``, ``parta2.data.layouts.FrameSource``): KITTI, or the
+    camera-free one (``parta2.data.custom``: ``points/``, ``labels/``, ``ImageSets/``), whose
+    frames have no calibration and whose ``annos`` are ``LidarLabels``.
+
     Args:
-        root: dataset root (``training/``, ``testing/``, ``ImageSets/``).
+        root: dataset root (``training/``, ``testing/``, ``ImageSets/``; or ``points/``,
+            ``labels/``, ``ImageSets/``).
         split: ``train``, ``val``, ``test`` or any ``ImageSets/{split}.txt``.
         classes: target classes (default ``cfg.classes``).
         cfg: the data config (default ``DataConfig()``).
@@ -74,7 +79,9 @@ class KittiDataset(Dataset):
         self.cfg = cfg if cfg is not None else DataConfig()
         self.classes = list(classes) if classes is not None else list(self.cfg.classes)
         self.training = training
-        self.data_dir, self.frame_ids = split_dir_and_ids(self.root, split)
+        self.source = FrameSource.open(self.root, split, self.cfg, self.classes)
+        self.format = self.source.format
+        self.data_dir, self.frame_ids = self.source.data_dir, self.source.frame_ids
         self.sampler = (GTSampler.from_root(self.root, self.cfg.sampler, self.classes)
                         if training and self.cfg.sampler.enabled else None)
         # shared memory: DataLoader workers (also persistent ones) see set_epoch()
@@ -102,8 +109,7 @@ class KittiDataset(Dataset):
         return self._load(index)[0]
 
     def _load(self, index: int) -> tuple[Frame, np.ndarray]:
-        return load_raw_frame(self.data_dir, self.frame_ids[index], self.classes,
-                              self.cfg.fov_crop, self.cfg.point_cloud_range)
+        return self.source.load(index, point_cloud_range=self.cfg.point_cloud_range)
 
     def get_frame(self, index: int) -> Frame:
         """Sample ``index`` (raises DataFormatError on bad data, whatever skip_bad_frames)."""

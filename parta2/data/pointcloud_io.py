@@ -1,9 +1,18 @@
-"""Point-cloud files for inference: KITTI ``.bin``, NumPy ``.npy`` and PCD ``.pcd``.
+"""Point-cloud files: ``.bin`` (KITTI, nuScenes, any float32 records), NumPy ``.npy``, PCD
+``.pcd``, and the intensity scale.
 
 :func:`read_points` returns (N, 4) float32 ``x, y, z, intensity`` in the
 LiDAR frame (DESIGN.md §2) whatever the format:
 
-* ``.bin``: KITTI velodyne (``parta2.data.kitti.read_velodyne``).
+* ``.bin``: little-endian float32 records of ``point_dims`` values, x y z
+  intensity first, the rest ignored (:func:`read_bin`): KITTI 4, nuScenes
+  ``.pcd.bin`` 5 (x y z intensity ring). The count is given (``data.point_dims``,
+  ``--point-dims``), never guessed from the file size: without it a file is read
+  as 4 values per point and refused when its size is no multiple of 16 bytes or
+  when a 4th value is negative — what 5-value records read 4 at a time look like
+  (the 4th column then cycles through x, y, z, ring and intensity), since a
+  34 688-point nuScenes sweep (693 760 bytes) is also a whole number (43 360) of
+  16-byte records.
 * ``.npy``: an (N, C) real (integer or floating) array, C >= 3: columns x, y,
   z[, intensity, ...]; without a 4th column the intensity is 0; columns past
   the 4th are ignored. Complex, boolean, object and structured arrays are refused.
@@ -15,8 +24,11 @@ LiDAR frame (DESIGN.md §2) whatever the format:
 
 Rows with a NaN/inf coordinate are dropped (PCD marks missing returns that
 way; for ``.bin``/``.npy`` a warning says how many). Intensities are passed
-through unscaled: KITTI's are in [0, 1]; a sensor reporting 0-255 must be
-rescaled by the caller to match a KITTI-trained model.
+through unscaled unless an ``intensity_max`` is given: :func:`scale_intensity`
+divides by the sensor's full scale (``data.intensity_max``: KITTI 1, nuScenes
+and most sensors 255; 0 = no intensity, set to 0) and refuses a cloud with an
+intensity above it, naming the key, so that 0-255 values never reach a model
+trained on 0-1 ones unnoticed.
 """
 
 from __future__ import annotations
@@ -29,7 +41,8 @@ import numpy as np
 
 from parta2.errors import DataFormatError
 
-__all__ = ["read_points", "check_point_array", "read_pcd", "write_pcd", "lzf_decompress", "SUPPORTED_SUFFIXES"]
+__all__ = ["read_points", "read_bin", "scale_intensity", "check_point_array", "read_pcd",
+           "write_pcd", "lzf_decompress", "SUPPORTED_SUFFIXES", "intensity_rule"]
 
 SUPPORTED_SUFFIXES = (".bin", ".npy", ".pcd")
 _INTENSITY_NAMES = ("intensity", "i", "reflectance", "remission")
@@ -66,24 +79,114 @@ def _finite_rows(points: np.ndarray, path: Path, warn: bool) -> np.ndarray:
     return points
 
 
-def read_points(path: str | Path) -> np.ndarray:
+_DIMS_HINT = "data.point_dims / --point-dims"
+_INTENSITY_HINT = "data.intensity_max / --intensity-max"
+
+
+def read_bin(path: str | Path, point_dims: int | None = None,
+             allow_nonfinite: bool = True) -> np.ndarray:
+    """(N, 4) float32 ``x, y, z, intensity`` of a ``.bin`` of float32 records (module doc).
+
+    Args:
+        point_dims: values per point (>= 3; a 3-value file gets intensity 0). ``None``:
+            4, with the two checks of the module doc (size, negative 4th values).
+        allow_nonfinite: drop rows with a NaN/inf coordinate with a ``UserWarning``
+            (default); ``False``: such rows are an error.
+    Raises:
+        DataFormatError: naming the file and ``data.point_dims`` / ``--point-dims``.
+    """
+    path = Path(path)
+    raw = path.read_bytes()
+    dims = 4 if point_dims is None else int(point_dims)
+    if dims < 3:
+        raise DataFormatError(f"{path}: point_dims must be >= 3 (x, y, z first), got {dims}")
+    if len(raw) % (4 * dims):
+        fits = [d for d in range(3, 9) if d != dims and len(raw) % (4 * d) == 0]
+        given = (f"{dims} float32 per point ({_DIMS_HINT} {dims})" if point_dims is not None
+                 else f"4 float32 per point, the KITTI layout; {_DIMS_HINT} not given")
+        hint = (f"; its size is a whole number of {' or '.join(map(str, fits))}-value records:"
+                f" give the sensor's value count with {_DIMS_HINT} (nuScenes .pcd.bin: 5)"
+                if fits else f"; the file is truncated, or give the value count with {_DIMS_HINT}")
+        raise DataFormatError(f"{path}: size {len(raw)} bytes is not a multiple of "
+                              f"{4 * dims} ({given}){hint}")
+    table = np.frombuffer(raw, dtype="<f4").reshape(-1, dims)
+    pts = np.zeros((len(table), 4), np.float32)
+    pts[:, :min(dims, 4)] = table[:, :4]
+    if point_dims is None and len(pts):
+        negative = pts[:, 3] < 0
+        if negative.any():
+            raise DataFormatError(
+                f"{path}: {int(negative.sum())} of {len(pts)} points have a negative 4th value "
+                "when read as KITTI's 4 float32 (x y z intensity) per point: not intensities. "
+                f"The file likely has more values per point (nuScenes .pcd.bin: 5, x y z "
+                f"intensity ring): give the count with {_DIMS_HINT}")
+    if not allow_nonfinite:
+        bad = ~np.isfinite(pts).all(axis=1)
+        if bad.any():
+            raise DataFormatError(f"{path}: {int(bad.sum())} of {len(pts)} points have NaN/inf "
+                                  "values")
+    return _finite_rows(pts, path, warn=True) if len(pts) else pts
+
+
+def intensity_rule(intensity_max: float) -> str:
+    """The intensity rule in words, for summaries and reports."""
+    if intensity_max == 0:
+        return "intensity: none (data.intensity_max 0: every intensity set to 0)"
+    if intensity_max == 1:
+        return "intensity: KITTI scale 0-1, used as read (data.intensity_max 1)"
+    return (f"intensity: sensor scale 0-{intensity_max:g}, divided by {intensity_max:g} "
+            f"(data.intensity_max {intensity_max:g})")
+
+
+def scale_intensity(points: np.ndarray, intensity_max: float, where: str) -> np.ndarray:
+    """(N, 4) points with the intensity divided by ``intensity_max`` (0: set to 0), in place.
+
+    Raises:
+        DataFormatError: an intensity above ``intensity_max`` (or negative), naming
+            ``where`` and ``data.intensity_max`` / ``--intensity-max``.
+    """
+    if intensity_max == 0 or len(points) == 0:
+        points[:, 3] = 0.0
+        return points
+    inten = points[:, 3]
+    hi, lo = float(inten.max()), float(inten.min())
+    if hi > intensity_max * (1 + 1e-6) or lo < 0:
+        scale = "the KITTI scale 0-1" if intensity_max == 1 else f"0-{intensity_max:g}"
+        suggest = 255 if hi <= 255 else (65535 if hi <= 65535 else None)
+        fix = (f"for a 0-{suggest} sensor set {_INTENSITY_HINT} {suggest}" if suggest else
+               f"set {_INTENSITY_HINT} to the sensor's full scale")
+        raise DataFormatError(
+            f"{where}: intensities span {lo:g} to {hi:g}, outside data.intensity_max "
+            f"{intensity_max:g} ({scale}); {fix}, or 0 to ignore the intensity")
+    if intensity_max != 1:
+        points[:, 3] = inten / np.float32(intensity_max)
+    return points
+
+
+def read_points(path: str | Path, point_dims: int | None = None,
+                intensity_max: float | None = None) -> np.ndarray:
     """(N, 4) float32 ``x, y, z, intensity`` from a ``.bin``, ``.npy`` or ``.pcd`` file.
 
+    Args:
+        point_dims: values per point of a ``.bin`` (:func:`read_bin`); other formats
+            say it themselves.
+        intensity_max: :func:`scale_intensity` with it; ``None``: intensities as read.
     Raises:
         DataFormatError: unknown suffix, or a malformed file (the message names it).
         FileNotFoundError: no such file.
     """
-    path = Path(path)
+    pts = _read_points(Path(path), point_dims)
+    if intensity_max is not None:
+        pts = scale_intensity(pts, intensity_max, str(path))
+    return pts
+
+
+def _read_points(path: Path, point_dims: int | None) -> np.ndarray:
     if not path.is_file():
         raise FileNotFoundError(errno.ENOENT, "no such point-cloud file", str(path))
     suffix = path.suffix.lower()
     if suffix == ".bin":
-        from parta2.data.kitti import read_velodyne
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            pts = read_velodyne(path, allow_nonfinite=True)
-        return _finite_rows(pts.copy(), path, warn=True) if len(pts) else pts
+        return read_bin(path, point_dims)
     if suffix == ".npy":
         try:
             arr = np.load(path, allow_pickle=False)

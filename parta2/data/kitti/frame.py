@@ -27,9 +27,10 @@ import numpy as np
 import torch
 
 from parta2.data.kitti.calibration import Calibration, read_calib
-from parta2.data.kitti.io import KittiObject, image_size, read_label, read_split, read_velodyne
+from parta2.data.kitti.io import KittiObject, image_size, read_label, read_split
 from parta2.data.kitti.projection import project_lidar_boxes
 from parta2.data.pipeline import fov_mask, range_mask
+from parta2.data.pointcloud_io import read_bin, scale_intensity
 from parta2.errors import DataFormatError
 from parta2.geometry import boxes_camera_to_lidar, boxes_lidar_to_camera, limit_period
 from parta2.structures import Detections, Frame
@@ -139,11 +140,15 @@ def split_dir_and_ids(root: Path, split: str) -> tuple[Path, list[str]]:
     return data_dir, read_split(split_file)
 
 
-def read_frame_files(data_dir: Path, frame_id: str
+def read_frame_files(data_dir: Path, frame_id: str, point_dims: int | None = None,
+                     intensity_max: float = 1.0,
                      ) -> tuple[np.ndarray, Calibration, tuple[int, int], list[KittiObject] | None]:
     """The files of one frame as they are: ``(points (N, 4) float32, calib, image size
     (height, width), label objects)``; the labels are None without a ``label_2`` folder
-    (``testing``), and a missing label file inside one is an error.
+    (``testing``), and a missing label file inside one is an error. The velodyne file is
+    read with ``point_dims`` values per point and its intensity scaled by
+    ``intensity_max`` (``parta2.data.pointcloud_io``: ``data.point_dims``,
+    ``data.intensity_max``).
 
     Raises:
         DataFormatError: a missing or malformed file, naming the frame and the file.
@@ -151,7 +156,9 @@ def read_frame_files(data_dir: Path, frame_id: str
     data_dir = Path(data_dir)
     where = f"frame {frame_id} ({data_dir})"
     try:
-        points = read_velodyne(data_dir / "velodyne" / f"{frame_id}.bin")
+        velodyne = data_dir / "velodyne" / f"{frame_id}.bin"
+        points = scale_intensity(read_bin(velodyne, point_dims, allow_nonfinite=False),
+                                 intensity_max, str(velodyne))
         calib = read_calib(data_dir / "calib" / f"{frame_id}.txt")
         size = image_size(data_dir, frame_id)
         label_path = data_dir / "label_2" / f"{frame_id}.txt"
@@ -165,7 +172,8 @@ def read_frame_files(data_dir: Path, frame_id: str
 
 def load_raw_frame(
     data_dir: Path, frame_id: str, classes: Sequence[str], fov_crop: bool = True,
-    point_cloud_range: Sequence[float] | None = None,
+    point_cloud_range: Sequence[float] | None = None, point_dims: int | None = None,
+    intensity_max: float = 1.0,
 ) -> tuple[Frame, np.ndarray]:
     """Read one frame: velodyne, calib, label_2 (absent for ``testing``), the image size
     (``image_2`` PNG header, else 1242 x 375); the labels of ``classes`` -> LiDAR boxes
@@ -176,6 +184,7 @@ def load_raw_frame(
         classes: target classes (label k = ``classes[k-1]``).
         fov_crop: drop points outside the camera FOV.
         point_cloud_range: if given, a frame with no point inside it is an error.
+        point_dims, intensity_max: how the velodyne file is read (:func:`read_frame_files`).
     Returns:
         ``(frame, obstacles)``: the Frame (float32 ``gt_boxes``, ``num_points_in_gt`` -1)
         and the (K, 7) float32 LiDAR boxes of the non-target, non-DontCare labelled objects.
@@ -183,7 +192,7 @@ def load_raw_frame(
         DataFormatError: naming the frame.
     """
     where = f"frame {frame_id} ({data_dir})"
-    points, calib, size, annos = read_frame_files(data_dir, frame_id)
+    points, calib, size, annos = read_frame_files(data_dir, frame_id, point_dims, intensity_max)
     objects = [o for o in (annos or []) if o.type != "DontCare"]
     bad = [o for o in objects if not (np.isfinite(o.dimensions).all() and (o.dimensions > 0).all())]
     if bad:
