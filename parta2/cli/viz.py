@@ -25,11 +25,15 @@ def viz_from_args(args) -> int:
     min_score = float(getattr(args, "score_threshold", 0.0))
     check_sources(bool(args.checkpoint), args.det, min_score)
     detect, view = None, None
+    dims, inten = getattr(args, "point_dims", None), getattr(args, "intensity_max", None)
     if args.checkpoint:
         from parta2.engine.inference import Detector  # only when asked: --det needs no model
 
         detector = Detector.from_checkpoint(args.checkpoint)
         detect, view = detector.detect, detector.cfg.data.point_cloud_range
+        dims = dims if dims is not None else detector.cfg.data.point_dims
+        inten = inten if inten is not None else detector.cfg.data.intensity_max
     write_pictures(viz_frames(Path(args.data), args.split, ids, detect=detect, det_dir=args.det,
-                              min_score=min_score, point_cloud_range=view), out, html=args.html)
+                              min_score=min_score, point_cloud_range=view, point_dims=dims,
+                              intensity_max=inten), out, html=args.html)
     return 0

@@ -19,6 +19,14 @@
   ``Car@relaxed/AP_R11/bev/easy``, ``recall/Car/0.7/100``,
   ``part_error/Car/mean`` — what training logs and ``train.best_metric`` picks from.
 
+On the camera-free layout (``parta2.data.custom``: frames without a calibration whose
+``annos`` are ``LidarLabels``) the result files are LiDAR-frame label lines with the score
+last (``x y z dx dy dz heading class score``), and the metric is the camera-free one
+(``parta2.eval.lidar``): ``metrics.json`` holds ``"lidar": {"range": ..., "points": ...}``
+(3D / BEV AP by range band and by points in the box, each naming its definition), the
+tables go to ``OUT/lidar_table.txt``, and ``flat`` names are ``Car/AP_R40/3d/moderate``
+(points-in-box levels easy / moderate / hard) and ``Car/AP_R40/bev/0-30m`` (range bands).
+
 Recall (paper Table 5, tab:recall) uses the class-agnostic stage-I proposals against the
 class's GT boxes of difficulty easy or moderate; the part error (Table 14, tab:merror)
 the stage-I points inside the class's GT boxes (``parta2.eval.recall``).
@@ -38,6 +46,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from parta2.data.custom import LidarLabels, write_lidar_label
 from parta2.data.kitti.frame import detections_to_kitti
 from parta2.engine.build import default_components, model_from_checkpoint
 from parta2.errors import ConfigError, DataFormatError
@@ -60,8 +69,13 @@ def metric_names(classes: list[str]) -> set[str]:
     """Every name :func:`flatten_metrics` can produce for these classes (for validating keys)."""
     from parta2.eval.recall import IOU_THRESHOLDS, ROI_COUNTS
 
+    from parta2.eval.lidar import LIDAR_METRICS, range_difficulty
+
+    bands = range_difficulty().levels
     names = set()
     for c in classes:
+        for ap in ("AP_R11", "AP_R40"):
+            names |= {f"{c}/{ap}/{m}/{b}" for m in LIDAR_METRICS for b in bands}
         for key in (c, f"{c}@relaxed"):
             for ap in ("AP_R11", "AP_R40"):
                 for m in ("bbox", "bev", "3d", "aos"):
@@ -79,6 +93,14 @@ def flatten_metrics(result: dict) -> dict[str, float]:
             for m, values in entry[ap].items():
                 if values is not None:
                     flat.update({f"{key}/{ap}/{m}/{d}": float(v) for d, v in zip(_DIFFS, values)})
+    for res in (result.get("lidar") or {}).values():
+        levels = res["difficulty"]["levels"]
+        for key, entry in res.items():
+            if key == "difficulty":
+                continue
+            for ap in ("AP_R11", "AP_R40"):
+                for m, values in entry[ap].items():
+                    flat.update({f"{key}/{ap}/{m}/{d}": float(v) for d, v in zip(levels, values)})
     for cls, rec in (result.get("recall") or {}).items():
         for t, per_n in rec["recall"].items():
             flat.update({f"recall/{cls}/{t}/{n}": v for n, v in per_n.items() if v is not None})
@@ -140,6 +162,8 @@ def evaluate_model(
     recall = {c: RecallAccumulator() for c in classes}
     part = {c: PartErrorAccumulator() for c in classes}
     gt_annos, det_annos = [], []
+    lidar_gt, lidar_det = [], []
+    camera_free = getattr(dataset, "format", "kitti") == "custom"
     scored = True
     n_frames, seconds = 0, 0.0
     bar = tqdm(total=len(dataset), desc="evaluate", disable=not progress, dynamic_ncols=True,
@@ -155,7 +179,12 @@ def evaluate_model(
         for frame, det in zip(batch.frames, dets, strict=True):
             det = det.to("cpu")
             n_frames += 1
-            if frame.calib is not None:
+            if camera_free or isinstance(frame.annos, LidarLabels):
+                lidar_det.append(_lidar_result(det, out_dir, frame.frame_id))
+                if frame.annos is not None:
+                    lidar_gt.append(frame.annos)
+                objects = None
+            elif frame.calib is not None:
                 objects = detections_to_kitti(det, frame.calib, tuple(frame.image_size))
                 if out_dir is not None:
                     from parta2.data.kitti import write_label
@@ -180,6 +209,11 @@ def evaluate_model(
         result["kitti"] = evaluate(gt_annos, det_annos, classes)
     else:
         result["kitti"] = None
+    if lidar_gt and len(lidar_gt) == len(lidar_det):
+        from parta2.eval.lidar import evaluate_lidar
+
+        result["lidar"] = {d: evaluate_lidar(lidar_gt, lidar_det, classes, d)
+                           for d in ("range", "points")}
     result["recall"] = {c: r.result() for c, r in recall.items() if r.num_gt}
     result["part_error"] = {c: p.result() for c, p in part.items() if p.errors}
     result["seconds_per_frame"] = seconds / n_frames if n_frames else None
@@ -211,18 +245,24 @@ def check_split_inputs(data_root: str | Path, split: str, out_dir: str | Path | 
                        ) -> list[str]:
     """The ids of ``split`` after checking, before any model runs, that it names frames
     and that every frame has its files: ``velodyne/ID.bin``, ``calib/ID.txt`` and, when
-    the split has a ``label_2`` folder, ``label_2/ID.txt`` (``skip_bad_frames`` skips
+    the split has a ``label_2`` folder, ``label_2/ID.txt`` (camera-free layout:
+    ``points/ID.npy|.bin`` and, with a ``labels`` folder, ``labels/ID.txt``) (``skip_bad_frames`` skips
     malformed frames, not missing ones). ``out_dir`` must not be a file.
 
     Raises:
         DataFormatError: no split file, an empty split, ``out_dir`` a file.
         MissingFilesError: the frames without their files (the first few named).
     """
+    from parta2.data.custom import custom_split_ids, missing_custom_files, resolve_format
     from parta2.data.kitti.frame import split_dir_and_ids
     from parta2.eval.kitti import MissingFilesError
 
     root = Path(data_root)
-    data_dir, ids = split_dir_and_ids(root, split)
+    custom = resolve_format(root, "auto") == "custom"
+    if custom:
+        data_dir, ids = root, custom_split_ids(root, split)
+    else:
+        data_dir, ids = split_dir_and_ids(root, split)
     if not ids:
         raise DataFormatError(f"{root / 'ImageSets' / f'{split}.txt'}: split {split!r} names "
                               "no frames")
@@ -233,8 +273,11 @@ def check_split_inputs(data_root: str | Path, split: str, out_dir: str | Path | 
     kinds = [("velodyne", ".bin"), ("calib", ".txt")]
     if (data_dir / "label_2").is_dir():
         kinds.append(("label_2", ".txt"))
-    missing = [data_dir / sub / f"{i}{ext}" for i in ids for sub, ext in kinds
-               if not (data_dir / sub / f"{i}{ext}").is_file()]
+    if custom:
+        missing = missing_custom_files(root, ids)
+    else:
+        missing = [data_dir / sub / f"{i}{ext}" for i in ids for sub, ext in kinds
+                   if not (data_dir / sub / f"{i}{ext}").is_file()]
     if missing:
         frames = {p.stem for p in missing}
         shown = ", ".join(str(p) for p in missing[:3])
@@ -242,6 +285,16 @@ def check_split_inputs(data_root: str | Path, split: str, out_dir: str | Path | 
         raise MissingFilesError(f"split {split!r}: {len(frames)} of {len(ids)} frames lack "
                                 f"their files: {shown}{more}")
     return ids
+
+
+def _lidar_result(det: Detections, out_dir: Path | None, frame_id: str) -> LidarLabels:
+    """One frame's detections as camera-free result lines (written to ``out_dir/data``)."""
+    boxes = det.boxes.detach().double().numpy().reshape(-1, 7)
+    names = np.array(det.label_names, dtype="<U64").reshape(-1)
+    scores = det.scores.detach().double().numpy().reshape(-1)
+    if out_dir is not None:
+        write_lidar_label(out_dir / "data" / f"{frame_id}.txt", boxes, names, scores)
+    return LidarLabels(boxes, names, scores)
 
 
 def _add_stage_one(recall: dict, part: dict, frame, det: Detections) -> None:
@@ -264,6 +317,11 @@ def _write_outputs(result: dict, out_dir: Path) -> None:
 
     if result["kitti"] is not None:
         (out_dir / "kitti_table.txt").write_text(format_table(result["kitti"]) + "\n")
+    if result.get("lidar"):
+        from parta2.eval.lidar import format_lidar_table
+
+        (out_dir / "lidar_table.txt").write_text(
+            "\n\n".join(format_lidar_table(r) for r in result["lidar"].values()) + "\n")
     tmp = out_dir / "metrics.json.tmp"
     tmp.write_text(json.dumps(result, indent=2, allow_nan=True))
     tmp.replace(out_dir / "metrics.json")
@@ -276,6 +334,10 @@ def summary_lines(result: dict) -> list[str]:
     lines = []
     if result.get("kitti"):
         lines.append(format_table(result["kitti"]))
+    if result.get("lidar"):
+        from parta2.eval.lidar import format_lidar_table
+
+        lines += [format_lidar_table(r) for r in result["lidar"].values()]
     for cls, rec in (result.get("recall") or {}).items():
         r = rec["recall"]
         row = ", ".join(f"IoU {t}: " + " ".join(f"{n}:{v:.1f}" for n, v in per.items()

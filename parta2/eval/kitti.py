@@ -182,31 +182,37 @@ def _canonical_classes(classes: Sequence[str] | str) -> list[str]:
     return out
 
 
-def _ignored_gt(gt: _Annos, cls: str, difficulty: int) -> np.ndarray:
-    """(G,) int8: 0 valid, 1 ignored (neighbour or too hard), -1 other class (spec §2)."""
+def _ignored_gt(gt: _Annos, cls: str, difficulty: int | None) -> np.ndarray:
+    """(G,) int8: 0 valid, 1 ignored (neighbour or too hard), -1 other class (spec §2);
+    ``difficulty`` None: no box is too hard (the filter off)."""
     codes = _gt_codes(cls)
     is_c = gt.code == codes[0]
     neighbour = np.isin(gt.code, codes[1:])
     height = gt.bbox[:, 3] - gt.bbox[:, 1]
-    hard = ((gt.occluded > MAX_OCCLUSION[difficulty]) | (gt.truncated > MAX_TRUNCATION[difficulty])
-            | (height <= MIN_HEIGHT[difficulty]))
+    if difficulty is None:
+        hard = np.zeros(len(gt), bool)
+    else:
+        hard = ((gt.occluded > MAX_OCCLUSION[difficulty])
+                | (gt.truncated > MAX_TRUNCATION[difficulty]) | (height <= MIN_HEIGHT[difficulty]))
     out = np.full(len(gt), -1, dtype=np.int8)
     out[neighbour | (is_c & hard)] = 1
     out[is_c & ~hard] = 0
     return out
 
 
-def _ignored_det(det: _Annos, cls: str, difficulty: int) -> np.ndarray:
-    """(D,) int8: 1 if smaller than MIN_HEIGHT (any class), else 0 for class c, -1 other."""
+def _ignored_det(det: _Annos, cls: str, difficulty: int | None) -> np.ndarray:
+    """(D,) int8: 1 if smaller than MIN_HEIGHT (any class), else 0 for class c, -1 other;
+    ``difficulty`` None: no height rule."""
     height = np.abs(det.bbox[:, 1] - det.bbox[:, 3])
     out = np.where(det.code == _CODE[cls.lower()], 0, -1).astype(np.int8)
-    out[height < MIN_HEIGHT[difficulty]] = 1
+    if difficulty is not None:
+        out[height < MIN_HEIGHT[difficulty]] = 1
     return out
 
 
 def evaluate(gt_annos: Sequence, det_annos: Sequence, classes: Sequence[str] = DEFAULT_CLASSES,
              *, overlap_sets: Sequence[str] = ("strict", "relaxed"),
-             compute_aos: bool | None = None) -> dict:
+             compute_aos: bool | None = None, difficulty_filter: bool = True) -> dict:
     """The KITTI metric of detections against ground truth.
 
     Args:
@@ -216,6 +222,10 @@ def evaluate(gt_annos: Sequence, det_annos: Sequence, classes: Sequence[str] = D
         overlap_sets: ``"strict"`` (key ``"Car"``) and/or ``"relaxed"``
             (key ``"Car@relaxed"``), see ``MIN_OVERLAPS``.
         compute_aos: ``None``: AOS unless a detection has alpha == −10 ([DK]).
+        difficulty_filter: ``False`` switches off the height / occlusion / truncation
+            rules (GT and detections): the three levels are then the same, every GT box
+            of the class counts (neighbour classes stay ignored). What the camera-free
+            metric (``parta2.eval.lidar``, difficulty ``none``) is checked against.
 
     Returns:
         ``{"Car": {"min_overlap": {"bbox": .7, "bev": .7, "3d": .7},
@@ -261,7 +271,8 @@ def evaluate(gt_annos: Sequence, det_annos: Sequence, classes: Sequence[str] = D
                     cache[key] = [
                         _curves(gt, det, pg[idx], pd[idx], overlaps[m][idx],
                                 delta_alpha[idx] if aos else None,
-                                dc_ratio if m == "bbox" else None, c, d, thr)
+                                dc_ratio if m == "bbox" else None, c,
+                                d if difficulty_filter else None, thr)
                         for d in range(len(DIFFICULTIES))]
                 curves = cache[key]
                 entry["AP_R11"][m] = [ap_r11(p) for p, _ in curves]

@@ -107,12 +107,31 @@ def gt_part_locations(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray
     return part, inside.numpy().astype(np.float64)
 
 
-def _read_frame(data_dir: Path, frame_id: str):
+def _read_frame(data_dir: Path, frame_id: str, point_dims: int | None = None,
+                intensity_max: float = 1.0):
     """``(points (N, 4), calib, image_size, gt objects without DontCare)`` of one frame."""
     from parta2.data.kitti.frame import read_frame_files
 
-    points, calib, size, annos = read_frame_files(data_dir, frame_id)
+    points, calib, size, annos = read_frame_files(data_dir, frame_id, point_dims, intensity_max)
     return points, calib, size, [o for o in (annos or []) if o.type != "DontCare"]
+
+
+def _read_custom_frame(root: Path, frame_id: str, point_dims: int | None,
+                       intensity_max: float | None):
+    """``(points (N, 4), gt boxes (M, 7), names)`` of a camera-free frame (no labels: none)."""
+    from parta2.data.custom import point_file, read_custom_points, read_lidar_label
+
+    where = f"frame {frame_id} ({root})"
+    try:
+        points = read_custom_points(point_file(root, frame_id), point_dims,
+                                    0.0 if intensity_max is None else intensity_max)
+        label = root / "labels" / f"{frame_id}.txt"
+        gt = read_lidar_label(label) if label.is_file() else None
+    except FileNotFoundError as exc:
+        raise DataFormatError(f"{where}: missing file {exc.filename or exc}") from exc
+    if gt is None:
+        return points, np.zeros((0, 7)), []
+    return points, gt.boxes, list(gt.names)
 
 
 def _read_results(det_dir: Path, frame_id: str, calib):
@@ -124,6 +143,11 @@ def _read_results(det_dir: Path, frame_id: str, calib):
     if not path.is_file():
         print(f"parta2 viz: {path} not found: frame {frame_id} drawn without detections")
         return np.zeros((0, 7)), np.zeros(0), []
+    if calib is None:  # the camera-free layout's result files: LiDAR boxes, score last
+        from parta2.data.custom import read_lidar_label
+
+        res = read_lidar_label(path, with_score=True)
+        return res.boxes, res.scores, list(res.names)
     objects = [o for o in read_label(path, with_score=True) if o.type != "DontCare"]
     scores = np.array([np.nan if o.score is None else o.score for o in objects], np.float64)
     return objects_to_lidar_boxes(objects, calib), scores, [o.type for o in objects]
@@ -135,6 +159,8 @@ def _cropped(points: np.ndarray, calib, size, point_cloud_range: Sequence[float]
 
     if len(points) == 0:
         return points
+    if calib is None:
+        return points[range_mask(points, point_cloud_range)]
     return points[fov_mask(points, calib, size) & range_mask(points, point_cloud_range)]
 
 
@@ -156,22 +182,30 @@ def check_sources(detect: bool, det_dir: str | None, min_score: float) -> None:
 
 def viz_frames(root: Path, split: str, ids: Sequence[str], detect: DetectFn | None = None,
                det_dir: str | None = None, min_score: float = 0.0,
-               point_cloud_range: Sequence[float] | None = None) -> Iterator[VizFrame]:
+               point_cloud_range: Sequence[float] | None = None,
+               point_dims: int | None = None,
+               intensity_max: float | None = None) -> Iterator[VizFrame]:
     """The frames ``ids`` of ``root``/``split`` with detections from ``detect`` or ``det_dir``.
 
     ``min_score`` drops the detections scoring below it from the picture (the title says
     so); 0 draws every detection the model or the result file gives.
     ``point_cloud_range``: the view and crop ``(x0, y0, z0, x1, y1, z1)`` (the detector's
-    input range; default ``DataConfig``'s).
+    input range; default ``DataConfig``'s). A camera-free root (``parta2.data.custom``:
+    ``points/``, ``labels/``) is drawn without a FOV crop, its result files read as LiDAR
+    boxes; ``point_dims``, ``intensity_max``: how point files are read (``data.point_dims``,
+    ``data.intensity_max``; a detector's config gives them; without one a camera-free
+    frame's intensity is not needed and not read).
 
     Raises:
         ConfigError: see :func:`check_sources`.
         DataFormatError: a frame's files are missing or malformed.
     """
     from parta2.data.config import DataConfig
+    from parta2.data.custom import resolve_format
     from parta2.data.kitti.frame import objects_to_lidar_boxes, split_dir_and_ids
 
     check_sources(detect is not None, det_dir, min_score)
+    custom = resolve_format(root, "auto") == "custom"
     try:
         data_dir, _ = split_dir_and_ids(root, split)
     except DataFormatError:
@@ -180,9 +214,15 @@ def viz_frames(root: Path, split: str, ids: Sequence[str], detect: DetectFn | No
                 else DataConfig().point_cloud_range)
 
     for fid in ids:
-        points, calib, size, objects = _read_frame(data_dir, fid)
-        gt = objects_to_lidar_boxes(objects, calib)
-        vf = VizFrame(frame_id=fid, points=points, gt_boxes=gt, gt_names=[o.type for o in objects],
+        if custom:
+            points, gt, gt_names = _read_custom_frame(Path(root), fid, point_dims, intensity_max)
+            calib, size = None, None
+        else:
+            points, calib, size, objects = _read_frame(data_dir, fid, point_dims,
+                                                       1.0 if intensity_max is None
+                                                       else intensity_max)
+            gt, gt_names = objects_to_lidar_boxes(objects, calib), [o.type for o in objects]
+        vf = VizFrame(frame_id=fid, points=points, gt_boxes=gt, gt_names=gt_names,
                       point_cloud_range=pcr)
         if detect is not None:
             det = detect(points, calib=calib, image_size=size, frame_id=fid)
