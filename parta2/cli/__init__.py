@@ -76,17 +76,11 @@ def cmd_synth(args) -> int:
         beams=args.beams,
         images=args.images,
         progress=not args.quiet,
+        layout=args.format,
+        point_dims=args.point_dims,
+        intensity_max=args.intensity_max,
     )
     print(f"wrote {args.frames} frames to {args.out}")
-    return 0
-
-
-def cmd_prepare(args) -> int:
-    build_database = _need("parta2.data.database", "build_database")
-    summary = build_database(
-        Path(args.data), split=args.split, classes=_classes(args.classes), progress=not args.quiet
-    )
-    print(summary)
     return 0
 
 
@@ -114,6 +108,8 @@ def cmd_eval(args) -> int:
     format_table = _need("parta2.eval.kitti", "format_table")
     classes = _classes(args.classes) or ["Car", "Pedestrian", "Cyclist"]
     json_path = _output_file(args.json, "--json") if args.json else None
+    if _need("parta2.cli.eval_lidar", "label_format")(args) == "custom":
+        return _need("parta2.cli.eval_lidar", "eval_lidar_from_args")(args, classes, json_path)
     inputs = read_folders(Path(args.gt), Path(args.det),
                           split_file=Path(args.split) if args.split else None,
                           missing_as_empty=args.missing_as_empty)
@@ -145,6 +141,17 @@ def cmd_demo(args) -> int:
 # --------------------------------------------------------------------------- parser
 
 
+def _point_flags(s, dims_default: str = "data.point_dims of --config, else 4",
+                 inten_default: str = "data.intensity_max of --config, else 1") -> None:
+    """``--point-dims`` and ``--intensity-max`` (how point files are read)."""
+    s.add_argument("--point-dims", type=int, default=None,
+                   help=f"float32 values per point of .bin files (default {dims_default}; "
+                        "nuScenes .pcd.bin: 5)")
+    s.add_argument("--intensity-max", type=float, default=None,
+                   help=f"the sensor's full-scale intensity, divided out (default "
+                        f"{inten_default}; most sensors 255; 0: no intensity)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="parta2",
@@ -162,15 +169,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--val-fraction", type=float, default=0.5, help="fraction of frames in val")
     s.add_argument("--beams", type=int, default=64, help="LiDAR beams (64 = HDL-64E)")
     s.add_argument("--images", action="store_true", help="also write image_2 PNG renderings")
+    s.add_argument("--format", choices=["kitti", "custom"], default="kitti",
+                   help="custom: the camera-free layout (points/, labels/, ImageSets/)")
+    s.add_argument("--point-dims", type=int, default=None,
+                   help="custom: write .bin files of this many float32 per point")
+    s.add_argument("--intensity-max", type=float, default=1.0,
+                   help="custom: intensities written on a 0-N scale (e.g. 255)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 
     s = sub.add_parser("prepare", help="build the ground-truth sampling database of a dataset")
-    s.add_argument("--data", required=True, help="KITTI-layout dataset root")
+    s.add_argument("--data", required=True, help="dataset root (KITTI or camera-free layout)")
     s.add_argument("--split", default="train")
     s.add_argument("--classes", default=None, help="comma-separated (default Car,Pedestrian,Cyclist)")
+    s.add_argument("--config", default=None, help="run config whose data section to use")
+    _point_flags(s)
     s.add_argument("--quiet", action="store_true")
-    s.set_defaults(func=cmd_prepare)
+    s.set_defaults(func=_command("parta2.cli.prepare", "prepare_from_args"))
 
     s = sub.add_parser("train", help="train a Part-A2 model")
     s.add_argument("--config", required=True, help="YAML config (see configs/)")
@@ -201,6 +216,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--missing-as-empty", action="store_true",
                    help="a frame without a result file has no detections (default: an error, "
                         "as in the KITTI devkit)")
+    s.add_argument("--format", choices=["auto", "kitti", "custom"], default="auto",
+                   help="custom: camera-free LiDAR-frame labels (8 fields; results 9); "
+                        "auto: by the first label line's field count")
+    s.add_argument("--difficulty", default=None,
+                   help="custom: range, points, none (comma list; default range[,points])")
+    s.add_argument("--points", default=None, help="custom: point files, for --difficulty points "
+                   "(default: points/ beside --gt)")
+    s.add_argument("--range-bands", default=None, metavar="E,E,...",
+                   help="custom: range band edges in m (default 0,30,50; the last band is open)")
+    s.add_argument("--point-levels", default=None, metavar="N,N,N",
+                   help="custom: min points in a GT box for easy,moderate,hard (default 50,20,5)")
+    s.add_argument("--iou", default=None, metavar="CLASS=IOU,...",
+                   help="custom: overlap thresholds (default KITTI's; 0.5 for other classes)")
+    s.add_argument("--point-dims", type=int, default=None,
+                   help="custom: float32 values per point of .bin point files (default 4)")
     s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("detect", help="run a checkpoint on .bin/.npy/.pcd files")
@@ -210,6 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calib", default=None, help="KITTI calib file (for camera-frame labels)")
     s.add_argument("--format", choices=["kitti", "json"], default="kitti")
     s.add_argument("--device", default=None)
+    _point_flags(s, "the checkpoint's data.point_dims", "the checkpoint's data.intensity_max")
     s.set_defaults(func=_command("parta2.cli.detect", "detect_from_args"))
 
     s = sub.add_parser("viz", help="BEV pictures and an interactive 3D HTML page")
@@ -222,6 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--html", action="store_true", help="also write interactive HTML pages")
     s.add_argument("--score-threshold", type=float, default=0.0,
                    help="draw only the detections scoring at least this (default 0: all)")
+    _point_flags(s, "the checkpoint's data.point_dims", "the checkpoint's data.intensity_max")
     s.set_defaults(func=_command("parta2.cli.viz", "viz_from_args"))
 
     s = sub.add_parser("ablate", help="train the paper's ablation settings with equal budgets")
@@ -235,6 +267,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "differences, runs/<setting>_seed<k> for the extra seeds")
     s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     s.set_defaults(func=_command("parta2.cli.ablate", "ablate_from_args"))
+
+    s = sub.add_parser("convert-labels", help="KITTI label_2 (+calib) <-> camera-free labels")
+    s.add_argument("--to", required=True, choices=["custom", "kitti"],
+                   help="custom: KITTI -> LiDAR-frame labels; kitti: the other way")
+    s.add_argument("--labels", required=True, help="folder of the label files to convert")
+    s.add_argument("--calib", required=True, help="folder of KITTI calib files (one per frame)")
+    s.add_argument("--out", required=True, help="folder to write the converted files into")
+    s.add_argument("--split", default=None, help="ImageSets file: convert only these ids")
+    s.set_defaults(func=_command("parta2.cli.convert_labels", "convert_labels_from_args"))
 
     s = sub.add_parser("demo", help="synthesise data, train a small model, evaluate, draw")
     s.add_argument("--out", default="demo_out")

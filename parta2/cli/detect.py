@@ -7,7 +7,10 @@ and writes one file per input named after it: a KITTI result file
 (camera frame; needs ``--calib``) or JSON (LiDAR frame:
 ``engine.inference.detections_to_json``). Asked for KITTI without a calibration
 it writes JSON and says so. Every input, the calibration and ``--out`` are
-checked before the checkpoint is loaded. Dropped NaN/inf points and the reason
+checked before the checkpoint is loaded. Point files are read with ``--point-dims``
+values per ``.bin`` point and their intensities divided by ``--intensity-max`` (defaults:
+the checkpoint's ``data.point_dims`` and ``data.intensity_max``; a file that does not fit
+them is refused, naming the flag). Dropped NaN/inf points and the reason
 for 0 detections (empty cloud, no point in range, ...) are printed to stderr as
 ``parta2 detect: warning: FILE: ...``.
 """
@@ -78,11 +81,12 @@ def _warn(path: Path, message: str, stem: str | None = None) -> None:
     print(f"parta2 detect: warning: {path}: {message}", file=sys.stderr, flush=True)
 
 
-def _detect_one(detector: Detector, path: Path, stem: str, calib):
+def _detect_one(detector: Detector, path: Path, stem: str, calib,
+                point_dims: int | None = None, intensity_max: float | None = None):
     """Detections of one file; its warnings (dropped points, why 0) printed to stderr."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        points = read_points(path)
+        points = read_points(path, point_dims, intensity_max)
     notes = [w for w in caught if issubclass(w.category, UserWarning)]
     for w in notes:
         _warn(path, str(w.message))
@@ -113,6 +117,13 @@ def detect_from_args(args) -> int:
                          "input into the folder --out)")
     calib = read_calib(args.calib) if args.calib else None
     detector = Detector.from_checkpoint(args.checkpoint, device=args.device)
+    data_cfg = detector.cfg.data
+    dims = args.point_dims if getattr(args, "point_dims", None) is not None else data_cfg.point_dims
+    inten = (args.intensity_max if getattr(args, "intensity_max", None) is not None
+             else data_cfg.intensity_max)
+    if dims is not None and dims < 3 or inten < 0:
+        raise UsageError(f"--point-dims must be >= 3 and --intensity-max >= 0, got {dims}, "
+                         f"{inten}")
     fmt = args.format
     if fmt == "kitti" and calib is None:
         print("parta2 detect: no --calib given, so KITTI camera-frame labels cannot be written; "
@@ -121,7 +132,7 @@ def detect_from_args(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     total = 0
     for path, stem in zip(inputs, names):
-        det = _detect_one(detector, path, stem, calib)
+        det = _detect_one(detector, path, stem, calib, dims, inten)
         total += len(det)
         if fmt == "kitti":
             target = out / f"{stem}.txt"

@@ -209,7 +209,7 @@ def _is_float(t: str) -> bool:
 
 
 def format_lidar_line(box: Sequence[float], name: str, score: float | None = None,
-                      precision: int = 4) -> str:
+                      precision: int = 6) -> str:
     """One label line ``x y z dx dy dz heading class [score]``."""
     if not name or any(c.isspace() for c in name):
         raise ValueError(f"class name {name!r} must be one word")
@@ -218,7 +218,7 @@ def format_lidar_line(box: Sequence[float], name: str, score: float | None = Non
 
 
 def write_lidar_label(path: str | Path, boxes, names: Sequence[str], scores=None,
-                      precision: int = 4) -> None:
+                      precision: int = 6) -> None:
     """Write (M, 7) LiDAR boxes (numpy or torch) as a camera-free label (or result) file."""
     if hasattr(boxes, "detach"):
         boxes = boxes.detach().cpu().numpy()
@@ -303,7 +303,7 @@ def load_custom_frame(
         if not known.all():
             k = int(np.flatnonzero(~known)[0])
             raise DataFormatError(
-                f"{label_path}:{labels.lines[k]}: class {labels.names[k]!r} is not in "
+                f"{label_path}:{labels.lines[k]}: class {str(labels.names[k])!r} is not in "
                 f"data.classes {classes} (which have anchor / mean sizes in the model config) "
                 f"nor in data.ignore_classes {sorted(ignore)}: add it to one of them")
         labels_kept = labels

@@ -206,7 +206,8 @@ def build_database(
              f"({_format_bytes(stale_bytes)})") if stale_files else ""
     layout = ""
     if source.format == "custom" or cfg.intensity_max != 1 or cfg.point_dims is not None:
-        dims = f"{cfg.point_dims} values per .bin point" if cfg.point_dims else "4 per .bin point"
+        dims = (f"data.point_dims {cfg.point_dims}" if cfg.point_dims
+                else "data.point_dims not set: 4 values per .bin point")
         layout = f" [{source.format} layout; {dims}; {intensity_rule(cfg.intensity_max)}]"
     return (
         f"gt database: {len(objects)} objects ({listed}) from {len(ids) - skipped} {split} "

@@ -1,4 +1,4 @@
-"""Write simulated frames as a KITTI-layout dataset.
+"""Write simulated frames as a KITTI-layout dataset, or in the camera-free layout.
 
 Layout (DESIGN §7)::
 
@@ -7,6 +7,21 @@ Layout (DESIGN §7)::
     OUT/training/calib/NNNNNN.txt      KITTI 2011_09_26 calibration
     OUT/training/image_2/NNNNNN.png    optional: the sweep projected into camera 2
     OUT/ImageSets/train.txt, val.txt   frame ids (a seeded random split)
+
+The camera-free layout (``layout="custom"``, ``parta2 synth --format custom``;
+``parta2.data.custom``)::
+
+    OUT/points/NNNNNN.npy              (N,4) float32, the points in the camera's field of view
+                                       (where the labels are: a LiDAR-only dataset labels the
+                                       objects of its whole cloud); or NNNNNN.bin of
+                                       ``point_dims`` float32 per point (x y z intensity, then
+                                       zeros), intensities times ``intensity_max``: a
+                                       nuScenes-style sensor file (5, 255)
+    OUT/labels/NNNNNN.txt              x y z dx dy dz heading class (LiDAR frame, geometric
+                                       centre; the KITTI labels converted by
+                                       ``objects_to_lidar_boxes``), every labelled type
+                                       (Van, Truck, ...), no DontCare
+    OUT/ImageSets/train.txt, val.txt
 
 Output bytes depend only on (seed, frame count, val_fraction, beams, images):
 each frame is simulated from its own ``(seed, index)`` generator, the split
@@ -111,15 +126,58 @@ def write_frame(root: Path, frame_id: str, frame: SimFrame, images: bool) -> Non
         path.write_bytes(png_bytes(render_image(frame)))
 
 
-def generate_dataset(out: Path, frames: int, seed: int = 0, val_fraction: float = 0.5,
-                     beams: int = 64, images: bool = False, progress: bool = True) -> dict:
-    """Simulate ``frames`` frames and write them as a KITTI dataset under ``out``.
+def write_custom_frame(root: Path, frame_id: str, frame: SimFrame,
+                       point_dims: int | None = None, intensity_max: float = 1.0) -> int:
+    """Write one frame in the camera-free layout (module doc); returns the points written."""
+    from parta2.data.custom import write_lidar_label
+    from parta2.data.kitti.frame import objects_to_lidar_boxes
+    from parta2.data.pipeline import fov_mask
 
+    pts = frame.points[fov_mask(frame.points, frame.calib, frame.image_size)]
+    objects = [o for o in frame.objects if o.type != "DontCare"]
+    write_lidar_label(root / "labels" / f"{frame_id}.txt",
+                      objects_to_lidar_boxes(objects, frame.calib), [o.type for o in objects])
+    (root / "points").mkdir(parents=True, exist_ok=True)
+    if point_dims is None:
+        np.save(root / "points" / f"{frame_id}.npy", pts.astype(np.float32))
+    else:
+        table = np.zeros((len(pts), point_dims), "<f4")
+        table[:, :min(4, point_dims)] = pts[:, :min(4, point_dims)]
+        if point_dims >= 4:
+            table[:, 3] *= np.float32(intensity_max)
+        (root / "points" / f"{frame_id}.bin").write_bytes(table.tobytes())
+    return len(pts)
+
+
+def generate_dataset(out: Path, frames: int, seed: int = 0, val_fraction: float = 0.5,
+                     beams: int = 64, images: bool = False, progress: bool = True,
+                     layout: str = "kitti", point_dims: int | None = None,
+                     intensity_max: float = 1.0) -> dict:
+    """Simulate ``frames`` frames and write them as a KITTI dataset under ``out`` (or in the
+    camera-free layout, ``layout="custom"``: module doc).
+
+    Args:
+        point_dims, intensity_max: ``custom`` only: write ``.bin`` files of that many
+            float32 per point with the intensities scaled to 0-``intensity_max``
+            (default: ``.npy``, intensities 0-1).
     Returns a summary: frame count, total points, labelled objects per class.
 
     Raises:
-        ConfigError: frames < 1, seed < 0, beams < 1 or val_fraction outside [0, 1].
+        ConfigError: frames < 1, seed < 0, beams < 1, val_fraction outside [0, 1], an
+            unknown layout, images or point_dims with the wrong layout.
     """
+    if layout not in ("kitti", "custom"):
+        raise ConfigError(f"synth: --format must be kitti or custom, got {layout!r}")
+    if layout == "kitti" and (point_dims is not None or intensity_max != 1.0):
+        raise ConfigError("synth: --point-dims / --intensity-max need --format custom "
+                          "(KITTI velodyne files are 4 float32, intensity 0-1)")
+    if layout == "custom" and images:
+        raise ConfigError("synth: --images needs --format kitti (the camera-free layout has "
+                          "no camera)")
+    if point_dims is not None and point_dims < 4:
+        raise ConfigError(f"synth: --point-dims must be >= 4, got {point_dims}")
+    if not intensity_max > 0:
+        raise ConfigError(f"synth: --intensity-max must be > 0, got {intensity_max}")
     if frames < 1:
         raise ConfigError(f"synth: --frames must be >= 1, got {frames}")
     if seed < 0:
@@ -135,8 +193,12 @@ def generate_dataset(out: Path, frames: int, seed: int = 0, val_fraction: float 
     summary = {"frames": frames, "points": 0, "objects": {}}
     for index in tqdm(range(frames), desc="synth", unit="frame", disable=not progress):
         frame = simulate_frame(seed, index, beams=beams)
-        write_frame(root, f"{index:06d}", frame, images)
-        summary["points"] += int(frame.points.shape[0])
+        if layout == "custom":
+            summary["points"] += write_custom_frame(root, f"{index:06d}", frame, point_dims,
+                                                    intensity_max)
+        else:
+            write_frame(root, f"{index:06d}", frame, images)
+            summary["points"] += int(frame.points.shape[0])
         for obj in frame.objects:
             summary["objects"][obj.type] = summary["objects"].get(obj.type, 0) + 1
     write_split(root / "ImageSets" / "train.txt", train)
