@@ -21,7 +21,7 @@ def evaluate_from_args(args) -> int:
         raise DataFormatError(f"split {args.split!r} of {args.data}: every frame was skipped "
                               "as bad (data.skip_bad_frames); nothing was evaluated")
     print("\n".join(summary_lines(result)))
-    if result.get("kitti") is None:
+    if result.get("kitti") is None and not result.get("lidar"):
         print(f"split {args.split!r} has no labels: result files written, no KITTI metric")
     print(f"results: {out / 'data'}  metrics: {out / 'metrics.json'}")
     return 0
