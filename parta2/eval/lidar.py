@@ -14,9 +14,9 @@ difficulty definition is one of:
   sensor, disjoint bands ``[0, 30)``, ``[30, 50)``, ``[50, inf)`` m by default (levels
   ``0-30m``, ``30-50m``, ``50m+``). In a band, GT boxes of the class in another band are
   *ignored* (a detection matched to them is neither a TP nor an FP), and so are
-  detections whose centre is in another band (neither FP nor, when matched, TP) — KITTI's
-  rule for GTs and detections that fall outside a level, so an object on a band's edge
-  costs nothing whichever side its detection lands.
+  detections whose centre is in another band (never an FP there; a GT of the band whose
+  only match is such a detection is not found) — KITTI's rules for the GT boxes and the
+  detections that fall outside a level (its too-small 2D boxes).
 - ``points`` — **points in the box** (LiDAR returns inside the GT box, counted in the
   frame's cloud): cumulative levels like KITTI's, ``easy`` >= 50 points, ``moderate`` >= 20,
   ``hard`` >= 5 by default; GT boxes with fewer are ignored at that level. Detections are
