@@ -118,10 +118,11 @@ def detect_from_args(args) -> int:
     calib = read_calib(args.calib) if args.calib else None
     detector = Detector.from_checkpoint(args.checkpoint, device=args.device)
     data_cfg = detector.cfg.data
-    dims = args.point_dims if getattr(args, "point_dims", None) is not None else data_cfg.point_dims
+    dims = (args.point_dims if getattr(args, "point_dims", None) is not None
+            else getattr(data_cfg, "point_dims", None))
     inten = (args.intensity_max if getattr(args, "intensity_max", None) is not None
-             else data_cfg.intensity_max)
-    if dims is not None and dims < 3 or inten < 0:
+             else getattr(data_cfg, "intensity_max", None))
+    if dims is not None and dims < 3 or inten is not None and inten < 0:
         raise UsageError(f"--point-dims must be >= 3 and --intensity-max >= 0, got {dims}, "
                          f"{inten}")
     fmt = args.format

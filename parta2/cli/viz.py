@@ -31,8 +31,9 @@ def viz_from_args(args) -> int:
 
         detector = Detector.from_checkpoint(args.checkpoint)
         detect, view = detector.detect, detector.cfg.data.point_cloud_range
-        dims = dims if dims is not None else detector.cfg.data.point_dims
-        inten = inten if inten is not None else detector.cfg.data.intensity_max
+        data_cfg = detector.cfg.data
+        dims = dims if dims is not None else getattr(data_cfg, "point_dims", None)
+        inten = inten if inten is not None else getattr(data_cfg, "intensity_max", None)
     write_pictures(viz_frames(Path(args.data), args.split, ids, detect=detect, det_dir=args.det,
                               min_score=min_score, point_cloud_range=view, point_dims=dims,
                               intensity_max=inten), out, html=args.html)
