@@ -16,7 +16,12 @@ import sys
 from pathlib import Path
 
 from parta2.errors import ConfigError, Parta2Error
-from parta2.eval.lidar import evaluate_lidar, format_lidar_table, make_difficulty, read_lidar_folders
+from parta2.eval.lidar import (
+    evaluate_lidar,
+    format_lidar_table,
+    make_difficulty,
+    read_lidar_folders,
+)
 
 
 def _numbers(text: str | None, kind, flag: str):

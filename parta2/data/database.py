@@ -38,8 +38,8 @@ import torch
 
 from parta2.data.config import DEFAULT_CLASSES, DataConfig, SamplerConfig
 from parta2.data.layouts import FrameSource
-from parta2.data.pointcloud_io import intensity_rule
 from parta2.data.pipeline import box_owner
+from parta2.data.pointcloud_io import intensity_rule
 from parta2.errors import DataFormatError
 from parta2.geometry import box_frame_to_points, points_in_boxes_pairs, points_to_box_frame
 from parta2.structures import Frame

@@ -67,9 +67,8 @@ _DIFFS = ("easy", "moderate", "hard")
 
 def metric_names(classes: list[str]) -> set[str]:
     """Every name :func:`flatten_metrics` can produce for these classes (for validating keys)."""
-    from parta2.eval.recall import IOU_THRESHOLDS, ROI_COUNTS
-
     from parta2.eval.lidar import LIDAR_METRICS, range_difficulty
+    from parta2.eval.recall import IOU_THRESHOLDS, ROI_COUNTS
 
     bands = range_difficulty().levels
     names = set()

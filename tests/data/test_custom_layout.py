@@ -19,7 +19,6 @@ from parta2.data.kitti import write_split
 from parta2.errors import ConfigError, DataFormatError
 
 
-
 def car(x, y, yaw=0.0):
     return [x, y, -1.7 + 0.78, 3.9, 1.6, 1.56, yaw]
 
