@@ -22,6 +22,11 @@ LiDAR frame (DESIGN.md §2) whatever the format:
   ``remission``), else 0. ``SIZE``/``TYPE``/``COUNT`` are honoured (F 4/8,
   I/U 1/2/4/8); organised clouds (HEIGHT > 1) are flattened.
 
+* ``.las`` / ``.laz`` (ASPRS LAS), with the optional ``laspy`` package (``pip install
+  'parta2[las]'``; ``.laz`` also needs a LAZ backend, ``laspy[lazrs]``): the scaled
+  ``x y z`` as stored (a georeferenced file must be moved to the sensor frame first) and
+  the ``intensity`` field (usually 0-65535: give ``intensity_max``).
+
 Rows with a NaN/inf coordinate are dropped (PCD marks missing returns that
 way; for ``.bin``/``.npy`` a warning says how many). Intensities are passed
 through unscaled unless an ``intensity_max`` is given: :func:`scale_intensity`
@@ -41,10 +46,10 @@ import numpy as np
 
 from parta2.errors import DataFormatError
 
-__all__ = ["read_points", "read_bin", "scale_intensity", "check_point_array", "read_pcd",
+__all__ = ["read_points", "read_bin", "read_las", "scale_intensity", "check_point_array", "read_pcd",
            "write_pcd", "lzf_decompress", "SUPPORTED_SUFFIXES", "intensity_rule"]
 
-SUPPORTED_SUFFIXES = (".bin", ".npy", ".pcd")
+SUPPORTED_SUFFIXES = (".bin", ".npy", ".pcd", ".las", ".laz")
 _INTENSITY_NAMES = ("intensity", "i", "reflectance", "remission")
 _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "i1", ("I", 2): "<i2",
               ("I", 4): "<i4", ("I", 8): "<i8", ("U", 1): "u1", ("U", 2): "<u2",
@@ -198,8 +203,36 @@ def _read_points(path: Path, point_dims: int | None) -> np.ndarray:
         return _finite_rows(pts, path, warn=True)
     if suffix == ".pcd":
         return read_pcd(path)
+    if suffix in (".las", ".laz"):
+        return read_las(path)
     raise DataFormatError(f"{path}: unsupported point-cloud format {suffix!r} "
                           f"(expected one of {', '.join(SUPPORTED_SUFFIXES)})")
+
+
+def read_las(path: str | Path) -> np.ndarray:
+    """(N, 4) float32 ``x, y, z, intensity`` of a LAS / LAZ file (needs ``laspy``).
+
+    Raises:
+        DataFormatError: ``laspy`` (or its LAZ backend) missing, or an unreadable file.
+    """
+    path = Path(path)
+    try:
+        import laspy
+    except ImportError as exc:
+        raise DataFormatError(f"{path}: reading .las/.laz needs the optional laspy package: "
+                              "pip install 'parta2[las]'") from exc
+    try:
+        las = laspy.read(path)
+    except Exception as exc:  # noqa: BLE001 - laspy raises several kinds for a bad file
+        hint = " (.laz needs a LAZ backend: pip install 'laspy[lazrs]')" if (
+            path.suffix.lower() == ".laz" and "backend" in str(exc).lower()) else ""
+        raise DataFormatError(f"{path}: not a readable LAS/LAZ file ({exc}){hint}") from exc
+    n = len(las.points)
+    pts = np.zeros((n, 4), np.float32)
+    pts[:, 0], pts[:, 1], pts[:, 2] = np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)
+    if "intensity" in set(las.point_format.dimension_names):
+        pts[:, 3] = np.asarray(las.intensity, dtype=np.float32)
+    return _finite_rows(pts, path, warn=False)
 
 
 # --------------------------------------------------------------------------- PCD

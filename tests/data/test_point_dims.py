@@ -129,3 +129,35 @@ def test_detect_refuses_the_sweep_without_the_flag(tmp_path, capsys, monkeypatch
                "--point-dims", "5", "--intensity-max", "255"])
     assert rc == 0 and len(_Stub.seen) == 500 and _Stub.seen[:, 3].max() <= 1.0
     assert (out / "sweep.pcd.json").is_file()
+
+
+def test_pcd_with_uint8_intensity_after_other_fields_follows_the_rule(tmp_path):
+    """A PCD as a sensor driver writes it: intensity as uint8 0-255, after a ring field."""
+    rows = np.array([(1.0, 0.0, 5.0, 3.0, 2.0, 200), (0.0, 0.0, 1.0, 2.0, 3.0, 17)])
+    head = (b"VERSION 0.7\nFIELDS t ring x y z intensity\nSIZE 8 2 4 4 4 1\nTYPE F U F F F U\n"
+            b"COUNT 1 1 1 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA binary\n")
+    rec = np.zeros(2, dtype=[("t", "<f8"), ("ring", "<u2"), ("x", "<f4"), ("y", "<f4"),
+                             ("z", "<f4"), ("intensity", "u1")])
+    for name, col in zip(rec.dtype.names, rows.T):
+        rec[name] = col
+    (tmp_path / "s.pcd").write_bytes(head + rec.tobytes())
+    got = read_points(tmp_path / "s.pcd", intensity_max=255)
+    np.testing.assert_allclose(got, [[5, 3, 2, 200 / 255], [1, 2, 3, 17 / 255]], rtol=1e-6)
+    with pytest.raises(DataFormatError, match="s.pcd: intensities span 17 to 200"):
+        read_points(tmp_path / "s.pcd", intensity_max=1.0)
+
+
+def test_las_points_and_intensity(tmp_path):
+    laspy = pytest.importorskip("laspy")  # optional extra: parta2[las]
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    las = laspy.LasData(header)
+    xyz = np.array([[10.0, -2.5, -1.2], [3.25, 4.0, 0.5]])
+    las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    las.intensity = np.array([40000, 1200], np.uint16)
+    las.write(tmp_path / "a.las")
+    got = read_points(tmp_path / "a.las", intensity_max=65535)
+    np.testing.assert_allclose(got[:, :3], xyz, atol=1e-3)
+    np.testing.assert_allclose(got[:, 3], [40000 / 65535, 1200 / 65535], rtol=1e-6)
+    with pytest.raises(DataFormatError, match="--intensity-max 65535"):
+        read_points(tmp_path / "a.las", intensity_max=1.0)
