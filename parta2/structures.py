@@ -54,10 +54,13 @@ class Frame:
         occlusion: (M,) int64 KITTI occlusion level 0..3.
         truncation: (M,) float32 KITTI truncation 0..1.
         num_points_in_gt: (M,) int64 points inside each box (-1 if unknown).
-        calib: the frame's ``Calibration`` (``parta2.data.kitti``) or None.
+        calib: the frame's ``Calibration`` (``parta2.data.kitti``) or None (the
+            camera-free layout).
         image_size: (height, width) of image_2 in pixels.
         annos: the frame's full KITTI label objects (camera frame, every
-            class incl. DontCare) for evaluation, or None.
+            class incl. DontCare) for evaluation; for the camera-free layout a
+            ``parta2.data.custom.LidarLabels`` (LiDAR boxes of every labelled class,
+            their point counts); or None.
     """
 
     frame_id: str
