@@ -44,6 +44,8 @@ def test_camera_free_loop(tmp_path, capsys):
                  "--epochs", "1", *sets]) == 0
     ckpt = run / "checkpoints" / "last.pt"
     assert ckpt.is_file()
+    assert "data: custom layout; data.point_dims 5; intensity: sensor scale 0-255, divided by 255" \
+        in (run / "log.txt").read_text()
 
     assert main(["evaluate", "--checkpoint", str(ckpt), "--data", str(data), "--out", str(ev),
                  "--device", "cpu"]) == 0

@@ -631,6 +631,14 @@ class _Trainer:
             self.log.info(f"training {type(self.model).__name__} on {self.device} x "
                           f"{self.dist.world_size}: {len(self.train_set)} frames, "
                           f"{self.steps_per_epoch} steps/epoch, {tcfg.epochs} epochs")
+            fmt = getattr(self.train_set, "format", None)
+            if fmt is not None:  # the dataset's layout and how its point files are read
+                from parta2.data.pointcloud_io import intensity_rule
+
+                d = self.cfg.data
+                self.log.info(f"data: {fmt} layout; data.point_dims "
+                              f"{d.point_dims if d.point_dims is not None else 'not set (4)'}; "
+                              f"{intensity_rule(d.intensity_max)}")
         self.ddp.train()
         bar = tqdm(total=self.total_steps, initial=step, disable=not self.show_bar,
                    dynamic_ncols=True, unit="step", smoothing=0.1)
