@@ -74,6 +74,16 @@ def test_camera_free_loop(tmp_path, capsys):
     assert main(["viz", "--checkpoint", str(ckpt), "--data", str(data), "--frames", val[0],
                  "--out", str(pictures)]) == 0
     assert (pictures / f"{val[0]}_bev.png").is_file()
+    assert main(["viz", "--det", str(ev / "data"), "--data", str(data), "--frames", val[0],
+                 "--out", str(tmp_path / "pictures_det"), "--point-dims", "5"]) == 0
+    assert (tmp_path / "pictures_det" / f"{val[0]}_bev.png").is_file()
+    # the camera-free options are refused on KITTI label folders, not ignored
+    kitti = tmp_path / "kitti_labels"
+    kitti.mkdir()
+    (kitti / "000000.txt").write_text("Car 0 0 0 0 0 10 10 1.5 1.6 3.9 1 1.7 10 0\n")
+    assert main(["eval", "--gt", str(kitti), "--det", str(ev / "data"), "--difficulty",
+                 "points"]) == 2
+    assert "--difficulty: for camera-free labels" in capsys.readouterr().err
     det = tmp_path / "det"
     assert main(["detect", "--checkpoint", str(ckpt), str(data / "points" / f"{val[0]}.bin"),
                  "--out", str(det)]) == 0  # no calib: LiDAR-frame JSON; dims from the config

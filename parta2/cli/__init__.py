@@ -110,6 +110,7 @@ def cmd_eval(args) -> int:
     json_path = _output_file(args.json, "--json") if args.json else None
     if _need("parta2.cli.eval_lidar", "label_format")(args) == "custom":
         return _need("parta2.cli.eval_lidar", "eval_lidar_from_args")(args, classes, json_path)
+    _need("parta2.cli.eval_lidar", "check_kitti_args")(args)
     inputs = read_folders(Path(args.gt), Path(args.det),
                           split_file=Path(args.split) if args.split else None,
                           missing_as_empty=args.missing_as_empty)

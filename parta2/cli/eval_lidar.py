@@ -15,6 +15,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from parta2.errors import ConfigError, Parta2Error
 from parta2.eval.lidar import (
     evaluate_lidar,
@@ -72,7 +74,8 @@ def eval_lidar_from_args(args, classes: list[str], json_path: Path | None) -> in
                                 point_dims=getattr(args, "point_dims", None),
                                 missing_as_empty=args.missing_as_empty)
     for c in classes:
-        if not any((f.names == c).any() for f in inputs.gt_frames):
+        if not any((np.char.lower(f.names.astype(str)) == c.lower()).any()
+                   for f in inputs.gt_frames):
             print(f"parta2 eval: warning: no {c} in the ground truth of the {len(inputs.ids)} "
                   "evaluated frames: its AP is 0 whatever the detections", file=sys.stderr)
     ious = _ious(getattr(args, "iou", None))
@@ -103,3 +106,16 @@ def label_format(args) -> str:
                 if line.strip() and not line.startswith("#"):
                     return "custom" if len(line.split()) == 8 else "kitti"
     return "kitti"
+
+
+_CUSTOM_ONLY = ("difficulty", "points", "range_bands", "point_levels", "iou", "point_dims")
+
+
+def check_kitti_args(args) -> None:
+    """Refuse the camera-free options on KITTI label folders (they would be ignored)."""
+    from parta2.cli import UsageError
+
+    given = [f"--{k.replace('_', '-')}" for k in _CUSTOM_ONLY if getattr(args, k, None)]
+    if given:
+        raise UsageError(f"{', '.join(given)}: for camera-free labels (8 fields a line); "
+                         f"--gt {args.gt} holds KITTI label files (--format custom to force)")

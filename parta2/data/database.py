@@ -230,7 +230,7 @@ def _extract(source: FrameSource, progress, skip_bad_frames, tmp_points
         for index in iterator:
             frame_id = source.frame_ids[index]
             try:
-                frame, _ = source.load(index, fov_crop=False)
+                frame, _ = source.load(index, fov_crop=False, count_points=False)
             except DataFormatError as exc:
                 if not skip_bad_frames:
                     raise

@@ -109,7 +109,8 @@ class KittiDataset(Dataset):
         return self._load(index)[0]
 
     def _load(self, index: int) -> tuple[Frame, np.ndarray]:
-        return self.source.load(index, point_cloud_range=self.cfg.point_cloud_range)
+        return self.source.load(index, point_cloud_range=self.cfg.point_cloud_range,
+                                count_points=not self.training)
 
     def get_frame(self, index: int) -> Frame:
         """Sample ``index`` (raises DataFormatError on bad data, whatever skip_bad_frames)."""

@@ -68,14 +68,18 @@ class FrameSource:
                    list(classes) if classes is not None else list(cfg.classes))
 
     def load(self, index: int, fov_crop: bool | None = None,
-             point_cloud_range: Sequence[float] | None = None) -> tuple[Frame, np.ndarray]:
+             point_cloud_range: Sequence[float] | None = None,
+             count_points: bool = True) -> tuple[Frame, np.ndarray]:
         """``(frame, obstacles)`` of frame ``index`` as the layout's loader returns it
-        (``load_raw_frame`` / ``load_custom_frame``). ``fov_crop`` None: the config's."""
+        (``load_raw_frame`` / ``load_custom_frame``). ``fov_crop`` None: the config's;
+        ``count_points``: camera-free frames count the points of their labelled boxes (what
+        the metric's points-in-box difficulty reads; training does not need it)."""
         fid = self.frame_ids[index]
         c = self.cfg
         if self.format == "custom":
             return load_custom_frame(self.data_dir, fid, self.classes, c.ignore_classes,
-                                     point_cloud_range, c.point_dims, c.intensity_max)
+                                     point_cloud_range, c.point_dims, c.intensity_max,
+                                     count_points)
         return load_raw_frame(self.data_dir, fid, self.classes,
                               c.fov_crop if fov_crop is None else fov_crop, point_cloud_range,
                               c.point_dims, c.intensity_max)

@@ -49,11 +49,11 @@ from parta2.data.custom import (
     RANGE_BANDS_M,
     LidarLabels,
     count_points_in_boxes,
-    custom_split_ids,
     range_band,
     read_custom_points,
     read_lidar_label,
 )
+from parta2.data.kitti.io import read_split
 from parta2.errors import ConfigError, DataFormatError
 from parta2.eval.kitti_match import ap_r11, ap_r40, max_to_the_right, precision_curve
 from parta2.eval.kitti_overlap import pair_overlaps_bev_3d, same_frame_pairs
@@ -316,8 +316,11 @@ def read_lidar_folders(gt_dir: str | Path, det_dir: str | Path,
         split_file = Path(split_file)
         if not split_file.is_file():
             raise FileNotFoundError(2, "split file not found", str(split_file))
-        ids = custom_split_ids(split_file.parent.parent, split_file.stem) \
-            if split_file.parent.name == "ImageSets" else _read_ids(split_file)
+        ids = read_split(split_file)
+        twice = sorted({i for i in ids if ids.count(i) > 1})
+        if twice:
+            raise DataFormatError(f"{split_file}: frame id {twice[0]} appears more than once "
+                                  "(it would be evaluated twice)")
         frames_from = f"split {split_file}"
     else:
         ids = sorted(p.stem for p in gt_dir.glob("*.txt"))
@@ -348,12 +351,6 @@ def read_lidar_folders(gt_dir: str | Path, det_dir: str | Path,
                           if i not in missing else
                           LidarLabels(np.zeros((0, 7)), np.zeros(0, str), np.zeros(0)))
     return LidarFolderInputs(ids, frames_from, gt_frames, det_frames, missing)
-
-
-def _read_ids(path: Path) -> list[str]:
-    from parta2.data.kitti.io import read_split
-
-    return read_split(path)
 
 
 def _point_file_in(folder: Path, frame_id: str) -> Path:

@@ -145,3 +145,15 @@ def test_database_and_training_sampler_on_the_layout(custom_root):
     ds = KittiDataset(custom_root, "train", cfg=train_cfg, training=True)
     frame = ds[0]
     assert (frame.gt_names == "Car").sum() >= 2  # a car pasted from frame 1
+
+
+def test_evaluate_checks_the_layout_files_before_any_model(custom_root):
+    from parta2.engine.evaluate import check_split_inputs
+    from parta2.eval.kitti import MissingFilesError
+
+    assert check_split_inputs(custom_root, "train") == ["000000", "000001"]
+    (custom_root / "points" / "000001.npy").unlink()
+    (custom_root / "labels" / "000000.txt").unlink()
+    with pytest.raises(MissingFilesError, match=r"2 of 2 frames lack their files: .*000000.txt"
+                                                r".*points/000001.npy"):
+        check_split_inputs(custom_root, "train")
