@@ -47,6 +47,10 @@ def test_camera_free_loop(tmp_path, capsys):
     assert "data: custom layout; data.point_dims 5; intensity: sensor scale 0-255, divided by 255" \
         in (run / "log.txt").read_text()
 
+    # the checkpoint's config reads the files; a flag that contradicts the files is refused
+    assert main(["evaluate", "--checkpoint", str(ckpt), "--data", str(data), "--out",
+                 str(tmp_path / "bad"), "--device", "cpu", "--intensity-max", "1"]) == 1
+    assert "outside data.intensity_max 1" in capsys.readouterr().err
     assert main(["evaluate", "--checkpoint", str(ckpt), "--data", str(data), "--out", str(ev),
                  "--device", "cpu"]) == 0
     out = capsys.readouterr().out

@@ -198,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if available)")
     s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set train.lr=0.003 (repeatable)")
+    _point_flags(s, "the config's data.point_dims", "the config's data.intensity_max")
     s.set_defaults(func=_command("parta2.cli.train", "train_from_args"))
 
     s = sub.add_parser("evaluate", help="run a checkpoint on a split: KITTI results + metrics.json")
@@ -206,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--split", default="val")
     s.add_argument("--out", required=True)
     s.add_argument("--device", default=None)
+    _point_flags(s, "the checkpoint's data.point_dims", "the checkpoint's data.intensity_max")
     s.set_defaults(func=_command("parta2.cli.evaluate", "evaluate_from_args"))
 
     s = sub.add_parser("eval", help="the KITTI metric on label/result folders")

@@ -15,8 +15,12 @@ def evaluate_from_args(args) -> int:
     a run in which no frame could be read is an error, not an empty table.
     """
     out = Path(args.out)
+    data = {k: v for k, v in (("point_dims", getattr(args, "point_dims", None)),
+                              ("intensity_max", getattr(args, "intensity_max", None)))
+            if v is not None}
+    extra = {"data_overrides": data} if data else {}
     result = evaluate_checkpoint(args.checkpoint, Path(args.data), args.split, out,
-                                 device=args.device)
+                                 device=args.device, **extra)
     if not result["num_frames"]:
         raise DataFormatError(f"split {args.split!r} of {args.data}: every frame was skipped "
                               "as bad (data.skip_bad_frames); nothing was evaluated")

@@ -15,6 +15,10 @@ def train_from_args(args) -> int:
         overrides.append(f"train.epochs={args.epochs}")
     if args.batch_size is not None:
         overrides.append(f"train.batch_size={args.batch_size}")
+    if getattr(args, "point_dims", None) is not None:
+        overrides.append(f"data.point_dims={args.point_dims}")
+    if getattr(args, "intensity_max", None) is not None:
+        overrides.append(f"data.intensity_max={args.intensity_max}")
     cfg = load_config(args.config, overrides)
     result = train(cfg, Path(args.data), Path(args.out), resume=args.resume, device=args.device)
     if result.finished and result.rank == 0:

@@ -223,17 +223,28 @@ def evaluate_model(
 
 
 def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, split: str,
-                        out_dir: str | Path, *, device: str | None = None) -> dict:
+                        out_dir: str | Path, *, device: str | None = None,
+                        data_overrides: dict | None = None) -> dict:
     """:func:`evaluate_model` of a checkpoint's model on ``split`` of a KITTI-layout
     ``data_root``, with the run config's batch size and loader workers (``parta2 evaluate``).
 
     Args:
         device: default cuda if available, else cpu.
+        data_overrides: ``data`` keys that replace the checkpoint config's for reading this
+            dataset, e.g. ``{"point_dims": 5, "intensity_max": 255}`` (``--point-dims``,
+            ``--intensity-max``).
     Returns:
         the metrics.json content (also written to ``out_dir``).
     """
+    import dataclasses
+
     check_split_inputs(data_root, split, out_dir)
     model, cfg = model_from_checkpoint(checkpoint, device=device)
+    if data_overrides:
+        try:
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **data_overrides))
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"data overrides {data_overrides}: {exc}") from exc
     comps = default_components()
     dataset = comps.build_dataset(cfg, Path(data_root), split, False)
     return evaluate_model(model, cfg, dataset, out_dir=out_dir, make_loader=comps.make_loader,
