@@ -265,7 +265,7 @@ def test_detect_directory_input(toy_checkpoint, toy_builder, tmp_path, capsys):
     (empty / "notes.txt").write_text("x")
     assert _detect(toy_checkpoint, empty, out=out) == 1
     err = capsys.readouterr().err
-    assert f"{empty}: folder holds no point-cloud files (.bin, .npy, .pcd)" in err
+    assert f"{empty}: folder holds no point-cloud files (.bin, .npy, .pcd, .las, .laz)" in err
 
 
 def test_detect_refuses_colliding_outputs(toy_checkpoint, toy_builder, tmp_path, capsys):
