@@ -210,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     _point_flags(s, "the checkpoint's data.point_dims", "the checkpoint's data.intensity_max")
     s.set_defaults(func=_command("parta2.cli.evaluate", "evaluate_from_args"))
 
-    s = sub.add_parser("eval", help="the KITTI metric on label/result folders")
+    s = sub.add_parser("eval", help="the KITTI (or camera-free) metric on label/result folders")
     s.add_argument("--gt", required=True, help="folder of KITTI label files")
     s.add_argument("--det", required=True, help="folder of KITTI result files (16 fields)")
     s.add_argument("--split", default=None, help="ImageSets file of frame ids (default: every label)")
@@ -236,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="custom: float32 values per point of .bin point files (default 4)")
     s.set_defaults(func=cmd_eval)
 
-    s = sub.add_parser("detect", help="run a checkpoint on .bin/.npy/.pcd files")
+    s = sub.add_parser("detect", help="run a checkpoint on .bin/.npy/.pcd/.las files")
     s.add_argument("--checkpoint", required=True)
     s.add_argument("inputs", nargs="+", metavar="INPUT")
     s.add_argument("--out", required=True)
