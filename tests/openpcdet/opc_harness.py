@@ -1,13 +1,16 @@
 """Run a parta2 model converted from OpenPCDet weights and record every stage under the names
 of the OpenPCDet reference fixtures (``../shared/reference/openpcdet-parta2*/README.md``).
 
-Not a test module: ``conftest.py`` puts this folder on ``sys.path``.
+Not a test module: ``conftest.py`` puts this folder on ``sys.path``. ``PARTA2_TEST_DEVICE``
+(default ``cpu``; ``cuda`` in ``benchmarks/gpu_check.sh``) picks the device the model runs on;
+the recorded stages come back on the CPU.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import zlib
 from pathlib import Path
 
@@ -27,6 +30,7 @@ HERE = Path(__file__).resolve().parent
 SHARED = ROOT.parent / "shared" / "reference"
 CONFIGS = {"anchor": ROOT / "configs" / "openpcdet_parta2_kitti.yaml",
            "free": ROOT / "configs" / "openpcdet_parta2_free_kitti.yaml"}
+DEVICE = torch.device(os.environ.get("PARTA2_TEST_DEVICE", "cpu"))
 MANIFESTS = {"anchor": HERE / "fixtures" / "openpcdet_parta2_manifest.json",
              "free": HERE / "fixtures" / "openpcdet_parta2_free_manifest.json"}
 
@@ -66,7 +70,7 @@ def converted_model(variant: str):
     model = build_model(cfg.model, cfg.data.classes)
     sd = from_openpcdet(regenerate_weights(load_manifest(variant)), model.state_dict())
     model.load_state_dict(sd, strict=True)
-    return model.eval(), cfg
+    return model.to(DEVICE).eval(), cfg
 
 
 def batch_from_voxels(voxel_features: torch.Tensor, voxel_coords_zyx: torch.Tensor,
@@ -81,7 +85,7 @@ def batch_from_voxels(voxel_features: torch.Tensor, voxel_coords_zyx: torch.Tens
         gt_boxes=torch.zeros(1, 1, 7), gt_labels=torch.zeros(1, 1, dtype=torch.int64),
         spatial_shape=d.spatial_shape, voxel_size=tuple(d.voxel_size),
         point_cloud_range=tuple(d.point_cloud_range), frame_ids=["000000"],
-    )
+    ).to(DEVICE)
 
 
 def _sparse(rec: dict, name: str, x) -> None:
@@ -122,11 +126,22 @@ def run_stages(model, cfg, batch: Batch, rois: torch.Tensor | None = None,
         on(model.anchor_head, lambda o: rec.__setitem__("anchor_preds", o))
     else:
         on(model.free_head, lambda o: rec.__setitem__("point_head.point_box_preds", o))
+    if rois is not None:
+        rois, roi_labels = rois.to(batch.device), roi_labels.to(batch.device)
     try:
-        return _run(model, cfg, batch, rois, roi_labels, rec)
+        out = _run(model, cfg, batch, rois, roi_labels, rec)
     finally:
         for h in hooks:
             h.remove()
+    return {k: _cpu(v) for k, v in out.items()}
+
+
+def _cpu(v):
+    if isinstance(v, torch.Tensor):
+        return v.cpu()
+    if isinstance(v, tuple):
+        return tuple(_cpu(x) for x in v)
+    return v
 
 
 def _run(model, cfg, batch, rois, roi_labels, rec) -> dict:
@@ -159,7 +174,7 @@ def _run(model, cfg, batch, rois, roi_labels, rec) -> dict:
         rec["roi_head.rois"] = rois
         rec["roi_head.roi_labels"] = roi_labels
     head = model.roi_head
-    r_batch = torch.zeros(r_boxes.shape[0], dtype=torch.int64)
+    r_batch = torch.zeros(r_boxes.shape[0], dtype=torch.int64, device=r_boxes.device)
     pooled = pool_rois(pts, head.pool_boxes(r_boxes, r_labels), r_batch, 1, head.cfg, head.pooled_part)
     rec["roi_head.pooled_part_features"] = pooled.part
     rec["roi_head.pooled_rpn_features"] = pooled.features
