@@ -4,9 +4,10 @@ One frame of the synthetic LiDAR world (``simulate_frame`` seed 10, two cars),
 cropped to x [0, 19.2], y [-9.6, 9.6] m at 0.1 m voxels, its ground returns thinned
 to 10 % and the points of non-target objects (buildings, poles, ...) dropped, so
 that a step fits a CPU. The detector is the small synthetic config (paper
-architecture) with a CPU-sized stage-II *training*: 32 sampled RoIs per frame, the
-GT boxes added to the RoI set (``add_gt_rois``: positives from the first step), one
-shared FC of 256. It is trained end to end with Adam until, in eval mode,
+architecture) with a CPU-sized stage II: 32 sampled RoIs per frame, the GT boxes added
+to the RoI set (``add_gt_rois``: positives from the first step), one shared FC of 256,
+and 10^3 RoI pooling (paper Table 3's range; the 14^3 default took Part-A²-free 80
+iterations and 234 s here, 10^3 70 iterations and 161 s on an AMD EPYC Zen 2). It is trained end to end with Adam until, in eval mode,
 
 * every visible car (>= 50 points in its box) has a ``Car`` detection with 3D IoU >= 0.7,
 * and stage II improves the boxes: over the stage-I candidate boxes that are
@@ -14,8 +15,8 @@ shared FC of 256. It is trained end to end with Adam until, in eval mode,
   stage-II refined boxes is higher than that of the candidates themselves — or, once
   the candidates are already tight (mean IoU >= 0.9, which Part-A²-free's one box per
   point reaches on one frame), within 0.01 of it: there is nothing left to refine, and
-  where the trajectory lands (0.918 vs 0.924 at iteration 80 on an AMD EPYC Zen 2,
-  above it on the Intel machine) depends on the CPU's float rounding,
+  where the trajectory lands (with 14^3 pooling 0.918 vs 0.924 at iteration 80 on an AMD
+  EPYC Zen 2, above it on the Intel machine) depends on the CPU's float rounding,
 
 checked every 5 iterations from the 20th, within 100 iterations (about 2 s (anchor)
 and 3-4 s (free) per iteration on the shared 2-core machine, so this is a ``slow``
@@ -51,7 +52,8 @@ MIN_ITERS = 20
 CHECK_EVERY = 5
 LR = 3e-3
 VISIBLE_POINTS = 50
-CPU_STAGE_TWO = {"roi_per_image": 32, "shared_fc": [256], "add_gt_rois": True}
+CPU_STAGE_TWO = {"roi_per_image": 32, "shared_fc": [256], "add_gt_rois": True,
+                 "pool_size": [10, 10, 10]}
 TIGHT, TIGHT_SLACK = 0.9, 0.01  # candidates this tight need only be kept (module docstring)
 
 
