@@ -10,9 +10,10 @@ KITTI-like scan), parta2's sparse engine. Each forward (eval, no grad) and forwa
   site hashing, sorting, neighbour search) or its scatter matrices / neighbour tables;
 * ``gather``: ``index_select`` (the pairs' input rows, the kernel slices);
 * ``gemm``: ``mm`` / ``bmm`` / ``baddbmm`` (the per-offset products, the centre offset);
-* ``scatter``: ``addmm_`` with the sparse 0/1 matrices (outputs, input gradients),
+* ``scatter``: the sparse 0/1 matrix products (``addmm``: outputs, input gradients),
   ``index_add_`` / ``index_fill_`` (weight-gradient reduction, padding);
-* ``other``: BatchNorm, ReLU, concatenation, copies, allocation.
+* ``other``: BatchNorm, ReLU, concatenation, copies, allocation, Python and autograd
+  overhead.
 
 Shares are of the summed self time (with 2 threads the ops' own parallel parts overlap,
 so the sum can exceed the wall time). Medians over ``--runs`` profiled runs after one
@@ -41,8 +42,11 @@ import parta2.sparse.modules as sparse_modules  # noqa: E402
 from parta2.sparse.rulebook import Rulebook  # noqa: E402
 
 BUCKETS = ("rulebook", "gather", "gemm", "scatter", "other")
-_GEMM = {"aten::mm", "aten::bmm", "aten::baddbmm", "aten::addmm"}
-_SCATTER = {"aten::addmm_", "aten::index_add_", "aten::index_fill_", "aten::scatter_add_"}
+_GEMM = {"aten::mm", "aten::bmm", "aten::baddbmm"}
+# the sparse CSR product ``out.addmm_(S, y)`` is recorded as aten::addmm (the dense engine
+# uses mm/bmm only: no reduction here exceeds MAX_REDUCTION)
+_SCATTER = {"aten::addmm", "aten::addmm_", "aten::index_add_", "aten::index_fill_",
+            "aten::scatter_add_"}
 _LABEL = "parta2.rulebook"
 
 
@@ -61,6 +65,8 @@ def _instrument() -> None:
 
 
 def _bucket(event) -> str:
+    if event.name == _LABEL:
+        return "rulebook"
     parent = event.cpu_parent
     while parent is not None:
         if parent.name == _LABEL:
@@ -82,9 +88,7 @@ def _profile(fn) -> tuple[float, dict[str, float]]:
         fn()
         wall = (time.perf_counter() - t0) * 1e3
     shares: dict[str, float] = defaultdict(float)
-    for ev in prof.events():
-        if ev.name == _LABEL or not ev.name.startswith("aten::"):
-            continue
+    for ev in prof.events():  # self times partition the profiled CPU time
         shares[_bucket(ev)] += ev.self_cpu_time_total / 1e3
     return wall, shares
 
