@@ -39,7 +39,7 @@ import numpy as np
 
 from parta2.data.kitti.io import read_split
 from parta2.data.pipeline import range_mask
-from parta2.data.pointcloud_io import check_point_array, read_bin, scale_intensity
+from parta2.data.pointcloud_io import read_bin, read_npy, scale_intensity
 from parta2.errors import ConfigError, DataFormatError
 from parta2.structures import Frame
 
@@ -141,13 +141,7 @@ def read_custom_points(path: str | Path, point_dims: int | None = None,
     if path.suffix.lower() == ".bin":
         pts = read_bin(path, point_dims, allow_nonfinite=False)
     else:
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise DataFormatError(f"{path}: not a readable .npy array ({exc})") from exc
-        check_point_array(arr, str(path))
-        pts = np.zeros((arr.shape[0], 4), np.float32)
-        pts[:, : min(4, arr.shape[1])] = arr[:, :4]
+        pts = read_npy(path)
         bad = ~np.isfinite(pts).all(axis=1)
         if bad.any():
             raise DataFormatError(f"{path}: {int(bad.sum())} of {len(pts)} points have NaN/inf "

@@ -46,7 +46,7 @@ import numpy as np
 
 from parta2.errors import DataFormatError
 
-__all__ = ["read_points", "read_bin", "read_las", "scale_intensity", "check_point_array", "read_pcd",
+__all__ = ["read_points", "read_bin", "read_npy", "read_las", "scale_intensity", "check_point_array", "read_pcd",
            "write_pcd", "lzf_decompress", "SUPPORTED_SUFFIXES", "intensity_rule"]
 
 SUPPORTED_SUFFIXES = (".bin", ".npy", ".pcd", ".las", ".laz")
@@ -133,6 +133,23 @@ def read_bin(path: str | Path, point_dims: int | None = None,
     return _finite_rows(pts, path, warn=True) if len(pts) else pts
 
 
+def read_npy(path: str | Path) -> np.ndarray:
+    """(N, 4) float32 ``x, y, z, intensity`` of an (N, C >= 3) real ``.npy`` array (module doc),
+    non-finite rows kept (the caller's rule drops or refuses them).
+
+    Raises:
+        DataFormatError: not a readable array, or not an (N, C >= 3) real one.
+    """
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise DataFormatError(f"{path}: not a readable .npy array ({exc})") from exc
+    check_point_array(arr, str(path))
+    pts = np.zeros((arr.shape[0], 4), np.float32)
+    pts[:, : min(4, arr.shape[1])] = arr[:, :4]
+    return pts
+
+
 def intensity_rule(intensity_max: float) -> str:
     """The intensity rule in words, for summaries and reports."""
     if intensity_max == 0:
@@ -193,14 +210,7 @@ def _read_points(path: Path, point_dims: int | None) -> np.ndarray:
     if suffix == ".bin":
         return read_bin(path, point_dims)
     if suffix == ".npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise DataFormatError(f"{path}: not a readable .npy array ({exc})") from exc
-        check_point_array(arr, str(path))
-        pts = np.zeros((arr.shape[0], 4), np.float32)
-        pts[:, : min(4, arr.shape[1])] = arr[:, :4]
-        return _finite_rows(pts, path, warn=True)
+        return _finite_rows(read_npy(path), path, warn=True)
     if suffix == ".pcd":
         return read_pcd(path)
     if suffix in (".las", ".laz"):
