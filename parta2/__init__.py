@@ -2,9 +2,20 @@
 
 The public Python entry point is :class:`parta2.Detector` (imported lazily so
 that ``import parta2`` stays cheap for the CLI and the data tools).
+
+Importing parta2 before torch sets OpenMP's passive waiting, as the ``parta2`` command
+does, unless the environment already chooses (:func:`parta2.machine.apply_openmp_policy`:
+beside any other busy process, libgomp's spinning made 2 threads slower than 1). Imported
+after torch, it changes nothing: the OpenMP runtime has read its settings by then.
 """
 
+import sys as _sys
+
+from parta2.machine import apply_openmp_policy as _apply_openmp_policy
 from parta2.version import __version__
+
+if "torch" not in _sys.modules:
+    _apply_openmp_policy()
 
 __all__ = ["Detector", "__version__"]
 

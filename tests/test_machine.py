@@ -80,3 +80,16 @@ def test_auto_is_a_config_value_and_others_are_refused():
     assert from_dict(RPNConfig, {"bf16_autocast": "auto"}).bf16_autocast == "auto"
     with pytest.raises(ConfigError, match="bf16_autocast"):
         from_dict(RPNConfig, {"bf16_autocast": "fast"})
+
+
+@pytest.mark.parametrize("torch_first", [False, True])
+def test_importing_parta2_before_torch_sets_the_policy(torch_first):
+    """``from parta2 import Detector`` in a fresh process gets passive waiting when parta2 comes
+    before torch; after torch it changes nothing (too late for the OpenMP runtime)."""
+    first = "import torch; " if torch_first else ""
+    code = (f"import os; {first}import parta2; from parta2 import Detector; "
+            "print(os.environ.get('OMP_WAIT_POLICY'))")
+    env = {k: v for k, v in os.environ.items() if k not in KEYS}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == ("None" if torch_first else "PASSIVE")
