@@ -24,7 +24,7 @@ from parta2.engine.distributed import pick_device
 from parta2.errors import CheckpointError, ConfigError
 from parta2.model import build_model as build_parta2
 
-__all__ = ["Components", "default_components", "model_from_checkpoint"]
+__all__ = ["Components", "SkipRandomInit", "default_components", "model_from_checkpoint"]
 
 
 @dataclass
@@ -66,7 +66,7 @@ def default_components() -> Components:
     return Components(_build_model, _build_dataset, _make_loader)
 
 
-class _SkipRandomInit(TorchFunctionMode):
+class SkipRandomInit(TorchFunctionMode):
     """Within it, the random weight initialisers (``nn.init``'s and the in-place
     ``Tensor.uniform_`` / ``normal_`` they call) are no-ops that return their
     tensor: for a model about to receive every weight from a checkpoint (strict
@@ -116,7 +116,7 @@ def model_from_checkpoint(
                               f"config's {cfg.class_names}")
     if build_model is None:
         build_model = default_components().build_model
-    with _SkipRandomInit():
+    with SkipRandomInit():
         model = build_model(cfg)
     load_model_state(model, ckpt, source=path)
     del ckpt  # the state is copied into the model: release the file mapping

@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from parta2.engine.build import SkipRandomInit
 from parta2.engine.checkpoint import CheckpointError, save_weights
 from parta2.engine.config import Config, config_to_dict, load_config
 from parta2.errors import Parta2Error
@@ -104,7 +105,8 @@ def model_from_openpcdet(path: str | Path, config: str | Path | Config | None = 
         cfg = config
     else:
         cfg = load_config(config, overrides)
-    model = build_model(cfg.model, cfg.class_names)
+    with SkipRandomInit():  # every weight comes from the checkpoint (strict load)
+        model = build_model(cfg.model, cfg.class_names)
     try:
         model.load_state_dict(from_openpcdet(state, model.state_dict()), strict=True)
     except OpenPCDetKeyError as exc:
