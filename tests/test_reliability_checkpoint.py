@@ -195,7 +195,7 @@ def test_skipping_random_init_is_thread_local():
     inside, release, drew = threading.Event(), threading.Event(), []
 
     def hold():
-        with engine_build._SkipRandomInit():
+        with engine_build.SkipRandomInit():
             state = torch.get_rng_state()
             torch.nn.Linear(64, 64)
             drew.append(not torch.equal(state, torch.get_rng_state()))
