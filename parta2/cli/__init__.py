@@ -135,11 +135,18 @@ def _command(module: str, name: str):
 
 
 def cmd_convert(args) -> int:
-    from parta2.engine.openpcdet import convert_openpcdet
+    from parta2.engine.openpcdet import convert_openpcdet, export_openpcdet
 
     out = Path(args.out)
     if out.is_dir():
         raise UsageError(f"--out {out} is a folder; give the file to write")
+    if args.target == "openpcdet":
+        if args.config or args.overrides:
+            raise UsageError("--to openpcdet takes the parta2 checkpoint as it is "
+                             "(no --config / --set)")
+        info = export_openpcdet(args.checkpoint, out)
+        print(f"wrote {out} (OpenPCDet checkpoint; {info['version']})")
+        return 0
     info = convert_openpcdet(args.checkpoint, out, args.config, args.overrides)
     what = info.get("preset") or (args.config and Path(args.config).name)
     extra = ", ".join(f"{k} {info[k]}" for k in ("epoch", "version") if k in info)
@@ -293,10 +300,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--split", default=None, help="ImageSets file: convert only these ids")
     s.set_defaults(func=_command("parta2.cli.convert_labels", "convert_labels_from_args"))
 
-    s = sub.add_parser("convert", help="convert a trained OpenPCDet Part-A2 checkpoint to parta2")
-    s.add_argument("checkpoint", help="OpenPCDet .pth (PartA2.yaml or PartA2_free.yaml model)")
-    s.add_argument("--from", dest="source", choices=["openpcdet"], default="openpcdet",
-                   help="the checkpoint's toolkit (openpcdet)")
+    s = sub.add_parser("convert", help="an OpenPCDet Part-A2 checkpoint to parta2, or back")
+    s.add_argument("checkpoint", help="OpenPCDet .pth (PartA2.yaml or PartA2_free.yaml model); "
+                                      "with --to openpcdet a parta2 checkpoint")
+    way = s.add_mutually_exclusive_group()
+    way.add_argument("--from", dest="source", choices=["openpcdet"], default="openpcdet",
+                     help="the checkpoint's toolkit (openpcdet): write a parta2 checkpoint")
+    way.add_argument("--to", dest="target", choices=["openpcdet"], default=None,
+                     help="write an OpenPCDet checkpoint of a parta2 one (an OpenPCDet preset's "
+                          "architecture)")
     s.add_argument("--config", default=None,
                    help="parta2 config of the same architecture (default: the preset the "
                         "checkpoint's keys name, configs/openpcdet_parta2*_kitti.yaml)")

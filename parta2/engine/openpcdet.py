@@ -18,15 +18,16 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from parta2.engine.build import SkipRandomInit
-from parta2.engine.checkpoint import CheckpointError, save_weights
+from parta2.engine.build import SkipRandomInit, model_from_checkpoint
+from parta2.engine.checkpoint import CheckpointError, atomic_save, load_checkpoint, save_weights
 from parta2.engine.config import Config, config_to_dict, load_config
 from parta2.errors import Parta2Error
 from parta2.model.builder import build_model
-from parta2.model.openpcdet import OpenPCDetKeyError, from_openpcdet
+from parta2.model.openpcdet import OpenPCDetKeyError, from_openpcdet, to_openpcdet
+from parta2.version import __version__
 
 __all__ = ["PRESETS", "read_openpcdet_state", "preset_for", "model_from_openpcdet",
-           "convert_openpcdet"]
+           "convert_openpcdet", "export_openpcdet"]
 
 _CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 #: preset name -> the config file of a parta2 checkout.
@@ -124,4 +125,26 @@ def convert_openpcdet(path: str | Path, out: str | Path, config: str | Path | No
                                           for k, v in info.items()}}
     save_weights(out, model=model, config=config_to_dict(cfg), class_names=cfg.class_names,
                  progress=progress)
+    return info
+
+
+def export_openpcdet(path: str | Path, out: str | Path) -> dict:
+    """Write ``out``, an OpenPCDet checkpoint (``{"epoch", "it", "model_state", "version"}``,
+    no optimizer state: for inference or fine-tuning from scratch) of parta2 checkpoint
+    ``path``, whose model must be one of the OpenPCDet presets' architectures. Returns what
+    was written besides the weights.
+
+    Raises:
+        CheckpointError: the model has a layer OpenPCDet's models do not (the message lists
+            the keys).
+    """
+    model, _ = model_from_checkpoint(path, "cpu")
+    progress = load_checkpoint(path, for_inference=True).get("progress", {})
+    try:
+        state = to_openpcdet(model.state_dict())
+    except OpenPCDetKeyError as exc:
+        raise CheckpointError(f"{path}: not an OpenPCDet architecture\n{exc}") from exc
+    info = {"epoch": int(progress.get("epoch", 0) or 0), "it": int(progress.get("step", 0) or 0),
+            "version": f"parta2+{__version__}"}
+    atomic_save({**info, "model_state": state}, out)
     return info

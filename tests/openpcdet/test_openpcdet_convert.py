@@ -162,3 +162,21 @@ def test_model_from_openpcdet_with_the_wrong_config_names_the_keys(tmp_path, wei
     torch.save({"model_state": weights["anchor"]}, src)
     with pytest.raises(CheckpointError, match="do not fit this config"):
         model_from_openpcdet(src, CONFIGS["free"])
+
+
+def test_convert_back_to_openpcdet_is_exact(tmp_path, weights, capsys):
+    """OpenPCDet -> parta2 -> OpenPCDet through the command gives the original state dict bit
+    for bit (``to_openpcdet``'s refusal of parta2-only layers is tested above); config options
+    with ``--to`` are a usage error."""
+    src = tmp_path / "PartA2_free.pth"
+    torch.save({"epoch": 80, "it": 7, "model_state": weights["free"], "version": "pcdet+0.6.0"}, src)
+    mid, back = tmp_path / "a2free.pt", tmp_path / "back.pth"
+    assert main(["convert", str(src), "--out", str(mid)]) == 0
+    assert main(["convert", "--to", "openpcdet", str(mid), "--out", str(back)]) == 0
+    assert "OpenPCDet checkpoint" in capsys.readouterr().out
+    state, info = read_openpcdet_state(back)
+    assert set(state) == set(weights["free"]) and info["version"].startswith("parta2+")
+    for k, v in weights["free"].items():
+        assert torch.equal(state[k], v), k
+    assert main(["convert", "--to", "openpcdet", str(mid), "--out", str(back),
+                 "--set", "model.roi_head.score_threshold=0.3"]) == 2
