@@ -30,8 +30,9 @@ model:
     # On this project's 2-core AMX CPU (bench_detector): inference 1599 -> 693 ms/frame,
     # training 5.9 -> 2.9 s/frame, the same AP within noise on the demo model; on an AMD
     # Zen 2 (AVX2 only) emulated bf16 made the RPN 29 s instead of 1.8 s, so "auto" keeps it
-    # float32 there. channels_last: 1.8 vs 2.1 s float32 on the Zen 2 (benchmarks/RESULTS.md).
-    channels_last: true
+    # float32 there, and channels-last with it (float32 channels-last on the Zen 2: forward
+    # 10 % faster, training backward 35-50 % slower; benchmarks/RESULTS.md).
+    channels_last: auto
     bf16_autocast: auto
     # Recompute the RPN blocks in the backward pass: peak training memory 3.2 -> 2.6 GB for
     # ~10 % more time per step (3.1 s/frame). Set false where memory is plentiful.

@@ -49,8 +49,8 @@ def test_native_bf16_from_the_cpu_flags():
 
 @pytest.mark.parametrize("native", [False, True])
 def test_rpn_auto_precision_follows_the_cpu(monkeypatch, native):
-    """``bf16_autocast: auto`` resolves by the CPU at build time; an explicit true/false is
-    kept whatever the CPU."""
+    """``bf16_autocast: auto`` resolves by the CPU at build time (``channels_last: auto``
+    follows it); an explicit true/false is kept whatever the CPU."""
     import torch
 
     from parta2.model import backbone
@@ -58,8 +58,8 @@ def test_rpn_auto_precision_follows_the_cpu(monkeypatch, native):
 
     monkeypatch.setattr(backbone, "has_native_bf16", lambda: native)
     small = dict(layer_nums=(1, 1), num_filters=(8, 16), num_upsample_filters=(8, 8))
-    auto = backbone.RPNBackbone2D(6, RPNConfig(**small, bf16_autocast="auto"))
-    assert auto.bf16_autocast == native
+    auto = backbone.RPNBackbone2D(6, RPNConfig(**small, bf16_autocast="auto", channels_last="auto"))
+    assert auto.bf16_autocast == native and auto.channels_last == native
     assert backbone.RPNBackbone2D(6, RPNConfig(**small, bf16_autocast=True)).bf16_autocast
     torch.manual_seed(0)
     plain = backbone.RPNBackbone2D(6, RPNConfig(**small)).eval()

@@ -316,7 +316,8 @@ class RPNBackbone2D(nn.Module):
         #: (:func:`parta2.machine.has_native_bf16`)
         self.bf16_autocast = (has_native_bf16() if cfg.bf16_autocast == "auto"
                               else bool(cfg.bf16_autocast))
-        self.channels_last = bool(cfg.channels_last)
+        self.channels_last = (self.bf16_autocast if cfg.channels_last == "auto"
+                              else bool(cfg.channels_last))
 
     def forward(self, bev: Tensor) -> Tensor:
         """(B, C, H8, W8) -> (B, 512, H8, W8) in the dtype of ``bev`` (bf16 autocast inside if

@@ -102,7 +102,9 @@ class RPNConfig:
         upsample_strides: transposed-conv stride of each block's deblock, to
             bring it back to the BEV map's stride (1, 2).
         num_upsample_filters: width of each deblock (256, 256) -> concat 512.
-        channels_last: run the 2D convs in ``torch.channels_last`` layout.
+        channels_last: run the 2D convs in ``torch.channels_last`` layout; ``"auto"``: exactly
+            when the bf16 autocast runs (on an AMD Zen 2 in float32, channels-last made the
+            RPN forward 10 % faster but the training backward 35-50 % slower).
         bf16_autocast: on the CPU, run the 2D RPN under bf16 autocast (fast on CPUs
             with AMX / AVX512-bf16, slow without; outputs come back in the input's dtype).
             ``"auto"``: only on a CPU with native bf16 dot products, checked when the model is
@@ -120,7 +122,7 @@ class RPNConfig:
     num_filters: tuple[int, int] = (128, 256)
     upsample_strides: tuple[int, int] = (1, 2)
     num_upsample_filters: tuple[int, int] = (256, 256)
-    channels_last: bool = False
+    channels_last: bool | Literal["auto"] = False
     bf16_autocast: bool | Literal["auto"] = False
     checkpoint: bool = False
 
