@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The CUDA check, in one go (issue 24): on a machine with an NVIDIA GPU, from the project root,
-#   bash benchmarks/gpu_check.sh            # about 5-8 minutes
+#   bash benchmarks/gpu_check.sh            # never run yet; each step has a time limit (12 min in all)
 # 1. the CUDA tests (every test parametrised over devices, spconv's CUDA backend if installed),
 # 2. the OpenPCDet equivalence tests with the model on the GPU (PARTA2_TEST_DEVICE=cuda),
 # 3. CUDA vs CPU on the paper's KITTI models (benchmarks/gpu_equivalence.py),

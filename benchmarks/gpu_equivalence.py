@@ -52,7 +52,8 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
 def _pair(boxes: torch.Tensor, ref: torch.Tensor) -> tuple[int, float]:
     """(boxes with a partner at 3D IoU >= 0.99 in ``ref``, the lowest best IoU)."""
     if boxes.shape[0] == 0 or ref.shape[0] == 0:
-        return 0, 0.0 if boxes.shape[0] != ref.shape[0] else 1.0
+        both_empty = boxes.shape[0] == ref.shape[0]
+        return 0, (1.0 if both_empty else 0.0)
     best = iou_3d(boxes.double().cpu(), ref.double().cpu()).max(dim=1).values
     return int((best >= 0.99).sum()), float(best.min())
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from parta2.data.kitti.io import read_split
 from parta2.data.pipeline import range_mask
-from parta2.data.pointcloud_io import read_bin, read_npy, scale_intensity
+from parta2.data.pointcloud_io import frame_file_errors, read_bin, read_npy, scale_intensity
 from parta2.errors import ConfigError, DataFormatError
 from parta2.structures import Frame
 
@@ -279,14 +279,10 @@ def load_custom_frame(
     """
     root = Path(root)
     where = f"frame {frame_id} ({root})"
-    try:
+    with frame_file_errors(where):
         points = read_custom_points(point_file(root, frame_id), point_dims, intensity_max)
         label_path = root / "labels" / f"{frame_id}.txt"
         labels = read_lidar_label(label_path) if label_path.parent.is_dir() else None
-    except DataFormatError as exc:
-        raise DataFormatError(f"{where}: {exc}") from exc
-    except FileNotFoundError as exc:
-        raise DataFormatError(f"{where}: missing file {exc.filename or exc}") from exc
     classes, ignore = list(classes), set(ignore_classes)
     if labels is None:
         labels_kept = None

@@ -40,13 +40,14 @@ from __future__ import annotations
 
 import errno
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from parta2.errors import DataFormatError
 
-__all__ = ["read_points", "read_bin", "read_npy", "read_las", "scale_intensity", "check_point_array", "read_pcd",
+__all__ = ["read_points", "read_bin", "read_npy", "frame_file_errors", "read_las", "scale_intensity", "check_point_array", "read_pcd",
            "write_pcd", "lzf_decompress", "SUPPORTED_SUFFIXES", "intensity_rule"]
 
 SUPPORTED_SUFFIXES = (".bin", ".npy", ".pcd", ".las", ".laz")
@@ -131,6 +132,18 @@ def read_bin(path: str | Path, point_dims: int | None = None,
             raise DataFormatError(f"{path}: {int(bad.sum())} of {len(pts)} points have NaN/inf "
                                   "values")
     return _finite_rows(pts, path, warn=True) if len(pts) else pts
+
+
+@contextmanager
+def frame_file_errors(where: str):
+    """Re-raise a bad or missing file met while reading one frame as a
+    :class:`DataFormatError` prefixed with ``where`` (the frame and its dataset)."""
+    try:
+        yield
+    except DataFormatError as exc:
+        raise DataFormatError(f"{where}: {exc}") from exc
+    except FileNotFoundError as exc:
+        raise DataFormatError(f"{where}: missing file {exc.filename or exc}") from exc
 
 
 def read_npy(path: str | Path) -> np.ndarray:

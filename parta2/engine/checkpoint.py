@@ -319,7 +319,8 @@ def check_resumable(ckpt: dict, path: str | Path) -> None:
         f"needs the run's full checkpoint checkpoints/last.pt")
 
 
-def _is_zip(path: Path) -> bool:
+def is_zip_file(path: Path) -> bool:
+    """Whether ``path`` is a zip archive (torch's default format, which ``mmap`` can read)."""
     with open(path, "rb") as f:
         return f.read(4) == b"PK\x03\x04"
 
@@ -340,7 +341,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
-        mmap = for_inference and _is_zip(path)  # torch's mmap error hides "corrupt" otherwise
+        mmap = for_inference and is_zip_file(path)  # torch's mmap error hides "corrupt" otherwise
         with warnings.catch_warnings(record=True) as caught:  # torch's pickle-protocol notes
             warnings.simplefilter("always")
             ckpt = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)

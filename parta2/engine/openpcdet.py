@@ -18,8 +18,14 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from parta2.engine.build import SkipRandomInit, model_from_checkpoint
-from parta2.engine.checkpoint import CheckpointError, atomic_save, load_checkpoint, save_weights
+from parta2.engine.build import SkipRandomInit
+from parta2.engine.checkpoint import (
+    CheckpointError,
+    atomic_save,
+    is_zip_file,
+    load_checkpoint,
+    save_weights,
+)
 from parta2.engine.config import Config, config_to_dict, load_config
 from parta2.errors import Parta2Error
 from parta2.model.builder import build_model
@@ -47,7 +53,7 @@ def read_openpcdet_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dic
     if not path.is_file():
         raise CheckpointError(f"{path}: no such OpenPCDet checkpoint")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True, mmap=_is_zip(path))
+        obj = torch.load(path, map_location="cpu", weights_only=True, mmap=is_zip_file(path))
     except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad file for the user
         raise CheckpointError(
             f"{path}: cannot read it as an OpenPCDet checkpoint with weights_only loading "
@@ -61,11 +67,6 @@ def read_openpcdet_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dic
         raise CheckpointError(f"{path}: no model_state of tensors (keys: {sorted(obj)[:8]})")
     info = {k: obj[k] for k in ("epoch", "it", "version") if k in obj}
     return dict(state), info
-
-
-def _is_zip(path: Path) -> bool:
-    with open(path, "rb") as f:
-        return f.read(4) == b"PK\x03\x04"
 
 
 def preset_for(state: dict[str, torch.Tensor]) -> str:
@@ -138,10 +139,10 @@ def export_openpcdet(path: str | Path, out: str | Path) -> dict:
         CheckpointError: the model has a layer OpenPCDet's models do not (the message lists
             the keys).
     """
-    model, _ = model_from_checkpoint(path, "cpu")
-    progress = load_checkpoint(path, for_inference=True).get("progress", {})
+    ckpt = load_checkpoint(path, for_inference=True)
+    progress = ckpt.get("progress", {})
     try:
-        state = to_openpcdet(model.state_dict())
+        state = to_openpcdet(ckpt["model"])
     except OpenPCDetKeyError as exc:
         raise CheckpointError(f"{path}: not an OpenPCDet architecture\n{exc}") from exc
     info = {"epoch": int(progress.get("epoch", 0) or 0), "it": int(progress.get("step", 0) or 0),

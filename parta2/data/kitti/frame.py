@@ -30,7 +30,7 @@ from parta2.data.kitti.calibration import Calibration, read_calib
 from parta2.data.kitti.io import KittiObject, image_size, read_label, read_split
 from parta2.data.kitti.projection import project_lidar_boxes
 from parta2.data.pipeline import fov_mask, range_mask
-from parta2.data.pointcloud_io import read_bin, scale_intensity
+from parta2.data.pointcloud_io import frame_file_errors, read_bin, scale_intensity
 from parta2.errors import DataFormatError
 from parta2.geometry import boxes_camera_to_lidar, boxes_lidar_to_camera, limit_period
 from parta2.structures import Detections, Frame
@@ -154,8 +154,7 @@ def read_frame_files(data_dir: Path, frame_id: str, point_dims: int | None = Non
         DataFormatError: a missing or malformed file, naming the frame and the file.
     """
     data_dir = Path(data_dir)
-    where = f"frame {frame_id} ({data_dir})"
-    try:
+    with frame_file_errors(f"frame {frame_id} ({data_dir})"):
         velodyne = data_dir / "velodyne" / f"{frame_id}.bin"
         points = scale_intensity(read_bin(velodyne, point_dims, allow_nonfinite=False),
                                  intensity_max, str(velodyne))
@@ -163,10 +162,6 @@ def read_frame_files(data_dir: Path, frame_id: str, point_dims: int | None = Non
         size = image_size(data_dir, frame_id)
         label_path = data_dir / "label_2" / f"{frame_id}.txt"
         annos = read_label(label_path) if label_path.parent.is_dir() else None
-    except DataFormatError as exc:
-        raise DataFormatError(f"{where}: {exc}") from exc
-    except FileNotFoundError as exc:
-        raise DataFormatError(f"{where}: missing file {exc.filename or exc}") from exc
     return points, calib, size, annos
 
 
