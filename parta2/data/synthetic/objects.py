@@ -3,7 +3,7 @@
 A ``Template`` is an object in its own frame: origin on the ground below its
 centre, x along its heading (forward), y to its left, z up. Target classes
 (Car, Van, Truck, Pedestrian, Cyclist) take their *label* dimensions
-(l along x, w along y, h) from KITTI's class statistics and fill them with
+(l along x, w along y, h) from ``SIZE_STATS`` and fill them with
 primitives shaped like the class; the label box is the tight axis-aligned box
 around the primitives, enlarged by ``LABEL_MARGIN`` on the sides and the top and by
 ``LABEL_MARGIN_BOTTOM`` below (the box's bottom stays about at the ground), so
@@ -13,13 +13,27 @@ face, and at most 4 cm x sin(24.9 deg) = 1.7 cm below the bottom on the
 steepest beam. (A KITTI annotator's box is not tighter than the point spread
 either.)
 
-Size statistics (m): KITTI training-set means +- std, clipped to the ranges
-of the brief: Car l 3.88+-0.43 [3.2, 4.7], w 1.63+-0.10 [1.4, 1.9],
-h 1.53+-0.14 [1.3, 1.7]; Pedestrian l 0.84+-0.23 [0.5, 1.0],
-w 0.66+-0.14 [0.4, 0.8], h 1.76+-0.11 [1.5, 1.9]; Cyclist l 1.76+-0.18
-[1.5, 1.9], w 0.60+-0.12 [0.5, 0.8], h 1.74+-0.10 [1.6, 1.9]; Van
-l 5.08+-0.46, w 1.90+-0.10, h 2.21+-0.17; Truck l 10.1+-2.6, w 2.58+-0.16,
-h 3.25+-0.42 (clipped to plausible ranges below).
+Sizes (m), ``SIZE_STATS``: each of l, w, h is a normal (mean, std) truncated to
+[lo, hi] (resampled, not clipped, so no mass piles up at the bounds), drawn
+independently of the body type the builder then picks. Sources:
+
+- Car: KITTI training-set car labels, l 3.88 +- 0.43, w 1.63 +- 0.10,
+  h 1.52 +- 0.13 (mean +- std; Wang et al., "Train in Germany, Test in the USA:
+  Making 3D Object Detectors Generalize", CVPR 2020, arXiv 2005.08139, the
+  dataset-statistics table; their code computes them as the mean and std of
+  every Car label of the split, github.com/cxy1997/3D_adapt_auto_driving
+  ``stat_norm/stat.py``). The means agree with the KITTI Car anchor that
+  SECOND, Part-A^2 (§3.1.3) and OpenPCDet (``tools/cfgs/kitti_models/PartA2.yaml``)
+  use, 3.9 x 1.6 x 1.56. Bounds: mean +- 2.5 std.
+- Pedestrian and Cyclist: the means are the KITTI anchors of the same
+  sources (Pedestrian 0.8 x 0.6 x 1.73, Cyclist 1.76 x 0.6 x 1.73). No
+  published spread was found; the std are our choice: 0.10 m on the height
+  (adult stature spread plus posture), 0.15 / 0.10 m on the length / width
+  (stride and arm swing change a walker's footprint more than a body's width),
+  bounds where the shapes still fit.
+- Van and Truck: no published KITTI statistics were found; means and spreads
+  are our choice from common vehicle dimensions (a panel van ~5 m x 1.9 m x 2.2 m,
+  a rigid truck 6.5-13 m).
 """
 
 from __future__ import annotations
@@ -34,14 +48,18 @@ LABEL_MARGIN = 0.05  # m added to each side and the top of the tight box (> 2 x 
 LABEL_MARGIN_BOTTOM = 0.02  # m below the tight box (steepest beam's share of the noise)
 TARGET_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
 
-# (mean, std, lo, hi) for l, w, h.
+# (mean, std, lo, hi) for l, w, h: a normal truncated to [lo, hi] (see the module docstring).
 SIZE_STATS = {
-    "Car": ((3.88, 0.43, 3.2, 4.7), (1.63, 0.10, 1.4, 1.9), (1.53, 0.14, 1.3, 1.7)),
-    "Pedestrian": ((0.84, 0.23, 0.5, 1.0), (0.66, 0.14, 0.4, 0.8), (1.76, 0.11, 1.5, 1.9)),
-    "Cyclist": ((1.76, 0.18, 1.5, 1.9), (0.60, 0.12, 0.5, 0.8), (1.74, 0.10, 1.6, 1.9)),
-    "Van": ((5.08, 0.46, 4.3, 6.0), (1.90, 0.10, 1.75, 2.15), (2.21, 0.17, 1.9, 2.6)),
-    "Truck": ((10.1, 2.6, 6.5, 13.0), (2.58, 0.16, 2.3, 2.8), (3.25, 0.42, 2.7, 3.9)),
+    "Car": ((3.88, 0.43, 2.81, 4.96), (1.63, 0.10, 1.38, 1.88), (1.52, 0.13, 1.20, 1.85)),
+    "Pedestrian": ((0.80, 0.15, 0.45, 1.15), (0.60, 0.10, 0.40, 0.85), (1.73, 0.10, 1.45, 2.00)),
+    "Cyclist": ((1.76, 0.15, 1.40, 2.10), (0.60, 0.10, 0.42, 0.85), (1.73, 0.10, 1.50, 2.00)),
+    "Van": ((5.08, 0.46, 4.30, 6.00), (1.90, 0.10, 1.75, 2.15), (2.21, 0.17, 1.90, 2.60)),
+    "Truck": ((10.1, 2.6, 6.5, 13.0), (2.58, 0.16, 2.30, 2.80), (3.25, 0.42, 2.70, 3.90)),
 }
+SIZE_DRAWS = 16  # normal draws per dimension; the first inside [lo, hi] is used (fixed count:
+# the generator advances the same way whatever the outcome; all 16 outside has p < 1e-5)
+CAR_BODIES = ("sedan", "hatchback", "estate", "suv", "mpv")
+CAR_BODY_WEIGHTS = (0.35, 0.25, 0.15, 0.15, 0.10)  # our choice: a German street's mix
 
 
 @dataclass(eq=False)
@@ -51,7 +69,8 @@ class Template:
     ``kind`` (k,), ``center`` (k,3), ``half`` (k,3), ``reflectivity`` (k,),
     ``dropout`` (k,): its k primitives (see ``primitives``; all aligned with
     the object's axes). ``box_center`` (3,) and ``box_size`` (3,) (l, w, h):
-    the label box in the object frame; ``name`` the class or clutter type.
+    the label box in the object frame; ``name`` the class or clutter type;
+    ``variant`` the body type of a car (``CAR_BODIES``), else "".
     """
 
     name: str
@@ -62,6 +81,7 @@ class Template:
     dropout: np.ndarray
     box_center: np.ndarray
     box_size: np.ndarray
+    variant: str = ""
 
     @property
     def target(self) -> bool:
@@ -108,8 +128,13 @@ class _Builder:
 
 
 def sample_size(name: str, rng: np.random.Generator) -> tuple[float, float, float]:
-    """Label dimensions (l, w, h) of a class from its KITTI statistics (clipped normal)."""
-    return tuple(float(np.clip(rng.normal(m, s), lo, hi)) for m, s, lo, hi in SIZE_STATS[name])
+    """Label dimensions (l, w, h) of a class: each a truncated normal (``SIZE_STATS``)."""
+    out = []
+    for m, s, lo, hi in SIZE_STATS[name]:
+        draws = rng.normal(m, s, SIZE_DRAWS)
+        inside = (draws >= lo) & (draws <= hi)
+        out.append(float(draws[np.argmax(inside)]) if inside.any() else float(m))
+    return tuple(out)
 
 
 def _paint(rng):
@@ -117,40 +142,66 @@ def _paint(rng):
     return float(rng.choice([0.08, 0.15, 0.25, 0.4, 0.6], p=[0.2, 0.25, 0.25, 0.15, 0.15]))
 
 
-def car(rng: np.random.Generator, size=None, name: str = "Car") -> Template:
-    """Body, bonnet, stepped windscreen, glass cabin with a roof, four wheels (Car; base of Van).
+GLASS_REFLECTIVITY, GLASS_DROPOUT = 0.08, 0.55  # windows: dark and mostly no return
 
-    Like a real car the shape is clearly not symmetric front to back: the cabin sits
-    behind the middle, the bonnet in front of it is lower than the rear deck and the
-    windscreen steps up from it. A front/back-symmetric car would make the heading,
-    and with it the part locations x and y, unobservable from the points.
+
+def car(rng: np.random.Generator, size=None, name: str = "Car", body: str | None = None) -> Template:
+    """A car of one body type (``CAR_BODIES``): body, bonnet, windscreen, glass cabin, roof,
+    four wheels.
+
+    The size comes first (``sample_size``), the body type independently after it
+    (``CAR_BODY_WEIGHTS``, or ``body``), so a body type does not tell the size.
+    Body types differ in where the cabin ends (sedan: a boot behind it; hatchback:
+    near the rear, with a sloped hatch; estate, SUV, MPV: at the rear), in the belt
+    line and ground clearance (SUV high, MPV low belt, short bonnet) and the wheel size.
+    Like a real car the shape is clearly not symmetric front to back: the bonnet in
+    front is lower than the rear (boot or cabin), the cabin sits behind the middle and
+    the windscreen steps up from the bonnet. A front/back-symmetric car would make the
+    heading, and with it the part locations x and y, unobservable from the points.
     """
     l, w, h = size or sample_size(name, rng)
+    if body is None:
+        body = CAR_BODIES[int(rng.choice(len(CAR_BODIES), p=CAR_BODY_WEIGHTS))]
     L, W, H = l - 2 * LABEL_MARGIN, w - 2 * LABEL_MARGIN, h - LABEL_MARGIN - LABEL_MARGIN_BOTTOM
     b = _Builder(name)
     paint = _paint(rng)
-    rw = float(min(rng.uniform(0.29, 0.35), 0.24 * H))
-    overhang = float(rng.uniform(0.55, 0.8)) + rw
-    belt = H * float(rng.uniform(0.52, 0.6))
+    rw_range = {"suv": (0.33, 0.38), "mpv": (0.30, 0.34)}.get(body, (0.29, 0.33))
+    rw = float(min(rng.uniform(*rw_range), 0.24 * H))
+    overhang = rw + L * float(rng.uniform(0.14, 0.2))
+    belt_range = {"suv": (0.58, 0.65), "mpv": (0.45, 0.52)}.get(body, (0.52, 0.6))
+    belt = H * float(rng.uniform(*belt_range))
+    floor = (0.9 if body == "suv" else 0.55) * rw  # body bottom (ground clearance)
     for sx in (1, -1):
         for sy in (1, -1):
             b.add(CYL_Y, (sx * (L / 2 - overhang), sy * (W / 2 - 0.11), rw), (rw, 0.1, rw), 0.05)
-    cab_len = L * float(rng.uniform(0.42, 0.52))
-    cab_x = -L * float(rng.uniform(0.06, 0.12))
-    cab_front = cab_x + cab_len / 2
+    hood_range = {"sedan": (0.24, 0.3), "mpv": (0.12, 0.18)}.get(body, (0.22, 0.27))
+    cab_front = L / 2 - L * float(rng.uniform(*hood_range))
+    if body == "sedan":
+        cab_rear = cab_front - L * float(rng.uniform(0.4, 0.5))
+    elif body == "hatchback":
+        cab_rear = -L / 2 + float(rng.uniform(0.1, 0.25))
+    else:
+        cab_rear = -L / 2 + float(rng.uniform(0.04, 0.12))
     screen = float(rng.uniform(0.25, 0.4))  # windscreen step, in front of the cabin
     hood_drop = H * float(rng.uniform(0.06, 0.12))
-    b.box((-L / 2, -W / 2, 0.55 * rw), (cab_front, W / 2, belt), paint)  # rear body
-    b.box((cab_front, -W / 2, 0.55 * rw), (L / 2, W / 2, belt - hood_drop), paint)  # bonnet
-    inset = float(rng.uniform(0.06, 0.12))
+    b.box((-L / 2, -W / 2, floor), (cab_front, W / 2, belt), paint)  # rear body
+    b.box((cab_front, -W / 2, floor), (L / 2, W / 2, belt - hood_drop), paint)  # bonnet
+    inset = float(rng.uniform(0.04, 0.08) if body in ("suv", "mpv") else rng.uniform(0.06, 0.12))
     roof = 0.05
-    b.box((cab_x - cab_len / 2, -W / 2 + inset, belt),
-          (cab_front, W / 2 - inset, H - roof), 0.08, drop=0.4)
+    hatch = L * float(rng.uniform(0.06, 0.1)) if body == "hatchback" else 0.0
+    b.box((cab_rear + hatch, -W / 2 + inset, belt), (cab_front, W / 2 - inset, H - roof),
+          GLASS_REFLECTIVITY, drop=GLASS_DROPOUT)
+    if hatch:  # the sloped hatch as a lower glass step at the rear of the cabin
+        b.box((cab_rear, -W / 2 + inset, belt), (cab_rear + hatch, W / 2 - inset,
+              belt + 0.6 * (H - belt)), GLASS_REFLECTIVITY, drop=GLASS_DROPOUT)
     b.box((cab_front, -W / 2 + inset, belt - hood_drop),
-          (cab_front + screen, W / 2 - inset, belt + 0.4 * (H - belt)), 0.08, drop=0.4)
-    b.box((cab_x - cab_len / 2 + 0.1, -W / 2 + inset + 0.05, H - roof),
+          (cab_front + screen, W / 2 - inset, belt + 0.4 * (H - belt)), GLASS_REFLECTIVITY,
+          drop=GLASS_DROPOUT)
+    b.box((cab_rear + hatch + 0.1, -W / 2 + inset + 0.05, H - roof),
           (cab_front - 0.1, W / 2 - inset - 0.05, H), paint)
-    return b.build(LABEL_MARGIN)
+    t = b.build(LABEL_MARGIN)
+    t.variant = body
+    return t
 
 
 def van(rng: np.random.Generator, size=None) -> Template:
@@ -168,7 +219,7 @@ def van(rng: np.random.Generator, size=None) -> Template:
     bonnet = float(rng.uniform(0.5, 0.9))
     b.box((-L / 2, -W / 2, belt), (L / 2 - bonnet - 0.5, W / 2, H), paint)
     b.box((L / 2 - bonnet - 0.5, -W / 2 + 0.05, belt), (L / 2 - bonnet, W / 2 - 0.05, H - 0.1),
-          0.08, drop=0.4)
+          GLASS_REFLECTIVITY, drop=GLASS_DROPOUT)
     return b.build(LABEL_MARGIN)
 
 
@@ -202,7 +253,7 @@ def pedestrian(rng: np.random.Generator, size=None) -> Template:
         b.add(CYL_Z, (s * stride, s * 0.09, hip / 2), (r_leg, r_leg, hip / 2), cloth_lo)
     sh = 0.81 * H
     arm_top, arm_bot = sh, 0.47 * H
-    arm_y = max(W / 2 - r_arm, 0.17)
+    arm_y = max(W / 2 - r_arm, 0.13)
     for s in (1, -1):
         b.add(CYL_Z, (-s * (L / 2 - r_arm), s * arm_y, (arm_top + arm_bot) / 2),
               (r_arm, r_arm, (arm_top - arm_bot) / 2), cloth_hi)
