@@ -84,3 +84,105 @@ def test_car_points_are_not_all_on_the_box_faces(heading):
     for body in ob.CAR_BODIES:
         car = ob.car(np.random.default_rng(1), size=(4.2, 1.7, 1.5), body=body)
         assert _inside_share(car, heading) > 0.15, body
+
+
+# --- scenes ---------------------------------------------------------------------------
+from parta2.data.synthetic import random_scene, simulate_frame  # noqa: E402
+from parta2.data.synthetic.ground import CrossStreet  # noqa: E402
+from parta2.data.synthetic.layout import PARKING_MODES, _Street  # noqa: E402
+
+
+def _wrap(a):
+    return np.angle(np.exp(1j * np.asarray(a)))
+
+
+@pytest.fixture(scope="module")
+def car_headings():
+    """Labelled cars of 40 frames: (LiDAR-frame heading, heading relative to the road there)."""
+    out = []
+    for i in range(40):
+        f = simulate_frame(3, i)
+        g = f.scene.ground
+        for o, box in zip(f.labelled, f.boxes):
+            if o.type == "Car":
+                u, _ = g.to_road(box[0], box[1])
+                out.append((box[6], box[6] - float(g.road_heading(u))))
+    return np.array(out)
+
+
+def test_car_headings_cover_the_circle(car_headings):
+    hist, _ = np.histogram(_wrap(car_headings[:, 0]), bins=8, range=(-np.pi, np.pi))
+    assert len(car_headings) > 300
+    assert hist.min() >= 0.03 * hist.sum(), hist  # every 45 deg sector holds cars
+
+
+def test_car_headings_mostly_follow_the_road_with_a_real_share_off_axis(car_headings):
+    rel = np.abs(_wrap(car_headings[:, 1]))
+    along = np.minimum(rel, np.pi - rel)  # 0: along the road, either way
+    assert (along < np.deg2rad(10)).mean() > 0.5
+    off = (along > np.deg2rad(20)).mean()
+    assert 0.1 < off < 0.45, off
+    # ... and seen from the ego car, fewer are axis-aligned than along their road
+    ego = np.abs(_wrap(car_headings[:, 0]))
+    ego_along = np.minimum(ego, np.pi - ego)
+    assert (ego_along < np.deg2rad(3)).mean() < (along < np.deg2rad(3)).mean()
+
+
+def test_scene_variety():
+    """Curved roads, an ego car off the road's axis, side streets at angles, T-junctions,
+    car parks and every parking mode all occur."""
+    curved = off_axis = lots = 0
+    angles, sides, modes = [], set(), set()
+    for i in range(80):
+        rng = np.random.default_rng(i)
+        g = random_scene(rng).ground
+        curved += g.road_curv != 0.0
+        off_axis += abs(g.road_yaw) > 0.15
+        angles += [c.angle for c in g.crosses]
+        sides |= {c.side for c in g.crosses}
+        st = _Street(np.random.default_rng(1000 + i), type(g)())
+        lots += st.lot is not None
+        modes |= {st.mode_r, st.mode_l}
+    assert 20 < curved < 60 and 8 < off_axis < 40 and lots > 8
+    assert sides == {0, 1, -1} and modes == set(PARKING_MODES)
+    assert np.ptp(angles) > 0.6 and min(abs(np.array(angles) - np.pi / 2)) < 0.2
+
+
+@pytest.mark.parametrize("curv", [0.0, 1 / 80, -1 / 300])
+def test_curved_road_frame(curv):
+    """to_road inverts from_road; road_heading is the direction of the u lines; v is the
+    distance from the reference line."""
+    g = GroundModel(road_yaw=0.4, road_curv=curv)
+    u, v = np.meshgrid(np.linspace(-70, 100, 30), np.linspace(-30, 30, 7))
+    x, y = g.from_road(u, v)
+    u2, v2 = g.to_road(x, y)
+    np.testing.assert_allclose(u2, u, atol=1e-9)
+    np.testing.assert_allclose(v2, v, atol=1e-9)
+    x1, y1 = g.from_road(u + 1e-5, v * 0)
+    x0, y0 = g.from_road(u, v * 0)
+    np.testing.assert_allclose(np.arctan2(y1 - y0, x1 - x0), _wrap(g.road_heading(u)), atol=1e-5)
+    h = g.road_heading(u)
+    np.testing.assert_allclose(np.hypot(x - x0, y - y0), np.abs(v), atol=1e-9)
+    np.testing.assert_allclose((x - x0) * -np.sin(h) + (y - y0) * np.cos(h), v, atol=1e-9)
+
+
+def test_side_street_at_an_angle_and_t_junction():
+    g = GroundModel(half_road=5.0, crosses=[CrossStreet(20.0, 4.0, 1.0, 0),
+                                            CrossStreet(-20.0, 4.0, 2.0, 1)])
+    s = np.linspace(13.0, 30.0, 12)  # clear of the main road (|v| <= 5) by > the offsets
+    for cr, sign, open_other in ((g.crosses[0], 1, True), (g.crosses[1], 1, False)):
+        phi = cr.angle
+        for side in (1, -1):
+            x, y = cr.u + side * s * np.cos(phi), side * s * np.sin(phi)
+            on = ~g.raised(x, y)
+            assert on.all() if (side == sign or open_other) else not on.any()
+            # beside the side street's carriageway: sidewalk
+            nx, ny = -np.sin(phi) * (cr.half + 1.0), np.cos(phi) * (cr.half + 1.0)
+            assert g.raised(x + nx, y + ny).all() and g.raised(x - nx, y - ny).all()
+
+
+def test_frames_are_deterministic_by_seed():
+    a, b, c = simulate_frame(4, 7), simulate_frame(4, 7), simulate_frame(5, 7)
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.boxes, b.boxes)
+    assert a.points.shape != c.points.shape or not np.array_equal(a.points, c.points)

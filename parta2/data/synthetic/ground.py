@@ -4,11 +4,15 @@ LiDAR frame (x forward, y left, z up, metres, sensor at the origin). The
 ground is the plane ``z = z0 + sx * x + sy * y`` (``z0`` about -1.73 m: the
 HDL-64E of KITTI sits 1.73 m above the road), raised by the kerb height on
 sidewalks, plus a small roughness ``r(x, y)`` (a sum of a few sinusoids, a
-few centimetres). Roads are described in the *road frame* ``(u, v)``: the
-LiDAR frame turned by ``road_yaw`` about z, u along the main road, v to its
-left. Everything outside the carriageway ``|v - v_mid| <= half_road`` is
-raised (sidewalks, lots), except the carriageway of an optional cross street
-``|u - cross_u| <= cross_half``.
+few centimetres). Roads are described in the *road frame* ``(u, v)``: u the
+arc length along the main road's reference line, v the signed distance to its
+left. The reference line passes through the origin at yaw ``road_yaw`` (from
+the LiDAR x axis) and bends with constant curvature ``road_curv`` (1/m,
+positive: the road turns left; 0: straight), so the road's direction at u is
+``road_yaw + road_curv * u`` (``road_heading``). Everything outside the
+carriageway ``|v - v_mid| <= half_road`` is raised (sidewalks, lots), except the
+carriageways of the side streets ``crosses`` (``CrossStreet``: straight, meeting
+the main road at u under any angle, on both sides or one side only, a T-junction).
 
 Ray casting is analytic: a ray meets the road plane and the raised plane at
 known ranges; if neither lands on its own region, the ray strikes the kerb
@@ -29,6 +33,19 @@ MARKING_HALF_WIDTH = 0.075  # m; lane lines are 15 cm wide
 ZEBRA_PERIOD = 1.0  # m; 0.5 m paint, 0.5 m gap
 
 
+@dataclass(frozen=True)
+class CrossStreet:
+    """A straight side street: it crosses the main road's centre line (v = v_mid) at
+    ``u``, ``half`` m of carriageway each side of its centre line, turned by ``angle``
+    (rad, CCW) from the main road's direction there; ``side`` 0: both sides of the main
+    road, +1 / -1: only to its left / right (a T-junction)."""
+
+    u: float
+    half: float
+    angle: float
+    side: int = 0
+
+
 @dataclass
 class GroundModel:
     """Parameters of the ground surface (see the module docstring for the frames)."""
@@ -36,11 +53,11 @@ class GroundModel:
     z0: float = -1.73
     slope: tuple[float, float] = (0.0, 0.0)
     road_yaw: float = 0.0
+    road_curv: float = 0.0  # 1/m; |road_curv| * |v| must stay < 1 where the road matters
     v_mid: float = 0.0
     half_road: float = 1e9  # default: no sidewalks, a plain plane
     kerb_height: float = 0.12
-    cross_u: float | None = None
-    cross_half: float = 0.0
+    crosses: list[CrossStreet] = field(default_factory=list)
     rough_amp: np.ndarray = field(default_factory=lambda: np.zeros(0))
     rough_k: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     rough_phase: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -55,21 +72,63 @@ class GroundModel:
     crossings: list[tuple[float, float]] = field(default_factory=list)
 
     # --- frames ---------------------------------------------------------------------
-    def to_road(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c, s = np.cos(self.road_yaw), np.sin(self.road_yaw)
-        return c * x + s * y, -s * x + c * y
+    def to_road(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """LiDAR (x, y) -> road frame (u, v), any shape."""
+        c, sn = np.cos(self.road_yaw), np.sin(self.road_yaw)
+        a, b = c * x + sn * y, -sn * x + c * y  # along / across the line's tangent at u = 0
+        k = self.road_curv
+        if k == 0.0:
+            return a, b
+        s, r = np.sign(k), 1.0 / abs(k)  # arc of radius r, its centre at b = s * r
+        theta = np.arctan2(a, r - s * b)
+        return r * theta, s * (r - np.hypot(a, s * b - r))
 
     def from_road(self, u, v):
-        c, s = np.cos(self.road_yaw), np.sin(self.road_yaw)
-        return c * u - s * v, s * u + c * v
+        """Road frame (u, v) -> LiDAR (x, y), any shape."""
+        k = self.road_curv
+        if k == 0.0:
+            a, b = u, v
+        else:
+            s, r = np.sign(k), 1.0 / abs(k)
+            theta, rho = np.asarray(u) / r, r - s * np.asarray(v)
+            a, b = rho * np.sin(theta), s * (r - rho * np.cos(theta))
+        c, sn = np.cos(self.road_yaw), np.sin(self.road_yaw)
+        return c * a - sn * b, sn * a + c * b
+
+    def road_heading(self, u):
+        """Yaw (LiDAR frame, CCW from +x) of the main road's direction at arc length u."""
+        return self.road_yaw + self.road_curv * np.asarray(u)
+
+    def cross_frame(self, cross: CrossStreet, x, y):
+        """LiDAR (x, y) -> (along, across) the side street ``cross``, metres, from the
+        point where its centre line meets the main road's centre line."""
+        px, py = self.from_road(cross.u, self.v_mid)
+        phi = float(self.road_heading(cross.u)) + cross.angle
+        dx, dy = np.asarray(x) - px, np.asarray(y) - py
+        return np.cos(phi) * dx + np.sin(phi) * dy, -np.sin(phi) * dx + np.cos(phi) * dy
+
+    def in_cross(self, x, y, margin: float = 0.0) -> np.ndarray:
+        """True on a side street's carriageway (grown by ``margin`` m), any shape."""
+        x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+        out = np.zeros(np.broadcast(x, y).shape, bool)
+        if not self.crosses:
+            return out
+        _, v = self.to_road(x, y)
+        for cr in self.crosses:
+            _, n = self.cross_frame(cr, x, y)
+            on = np.abs(n) < cr.half + margin
+            if cr.side:
+                on &= cr.side * (v - self.v_mid) > -margin
+            out |= on
+        return out
 
     # --- surface --------------------------------------------------------------------
     def raised(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """True where the surface is at kerb height (sidewalks, lots)."""
-        u, v = self.to_road(x, y)
+        _, v = self.to_road(x, y)
         out = np.abs(v - self.v_mid) > self.half_road
-        if self.cross_u is not None:
-            out &= np.abs(u - self.cross_u) > self.cross_half
+        if self.crosses:
+            out &= ~self.in_cross(x, y)
         return out
 
     def roughness(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -94,8 +153,7 @@ class GroundModel:
         if not road.any():
             return refl
         u, v = self.to_road(x, y)
-        on_main = np.ones_like(road) if self.cross_u is None else (
-            np.abs(u - self.cross_u) > self.cross_half)
+        on_main = ~self.in_cross(x, y)
         paint = np.zeros_like(road)
         for v_line, (dash, gap) in zip(self.lines_v, self.lines_dash):
             on = np.abs(v - v_line) < MARKING_HALF_WIDTH
@@ -149,16 +207,26 @@ class GroundModel:
                 lo = np.where(up, lo, mid)
             t[kerb] = hi
             surface[kerb] = SURF_KERB
-            # Kerb faces are vertical; their normal is along v or (cross street) along u.
-            c, s = np.cos(self.road_yaw), np.sin(self.road_yaw)
-            du = np.abs(c * dk[:, 0] + s * dk[:, 1])
-            dv = np.abs(-s * dk[:, 0] + c * dk[:, 1])
+            # Kerb faces are vertical; their normal is the main road's v direction there,
+            # or (a side street's kerb) the side street's normal.
             p_lo, p_hi = dk * lo[:, None], dk * hi[:, None]
-            _, v_lo = self.to_road(p_lo[:, 0], p_lo[:, 1])
+            u_lo, v_lo = self.to_road(p_lo[:, 0], p_lo[:, 1])
             _, v_hi = self.to_road(p_hi[:, 0], p_hi[:, 1])
             along_v = (np.abs(v_lo - self.v_mid) > self.half_road) != (
                 np.abs(v_hi - self.v_mid) > self.half_road)
-            cos[kerb] = np.where(along_v, dv, du)
+            yaw = self.road_heading(u_lo)
+            dv = np.abs(-np.sin(yaw) * dk[:, 0] + np.cos(yaw) * dk[:, 1])
+            dn = dv.copy()
+            if self.crosses:
+                best = np.full(kerb.size, np.inf)
+                for cr in self.crosses:
+                    _, n = self.cross_frame(cr, p_hi[:, 0], p_hi[:, 1])
+                    gap = np.abs(np.abs(n) - cr.half)
+                    phi = float(self.road_heading(cr.u)) + cr.angle
+                    cn = np.abs(-np.sin(phi) * dk[:, 0] + np.cos(phi) * dk[:, 1])
+                    dn = np.where(gap < best, cn, dn)
+                    best = np.minimum(best, gap)
+            cos[kerb] = np.where(along_v, dv, dn)
         flat = np.isfinite(t) & (surface != SURF_KERB)
         if self.rough_amp.size and flat.any():
             fi = np.nonzero(flat)[0]
