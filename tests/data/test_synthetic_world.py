@@ -186,3 +186,23 @@ def test_frames_are_deterministic_by_seed():
     np.testing.assert_array_equal(a.points, b.points)
     np.testing.assert_array_equal(a.boxes, b.boxes)
     assert a.points.shape != c.points.shape or not np.array_equal(a.points, c.points)
+
+
+def test_dropout_grows_at_grazing_incidence():
+    """Only the incidence term on: steep beams keep almost all returns, the flattest ones
+    on far road lose about grazing_dropout of them, each as 1 - 0.5 (1 - cos)^4 says."""
+    from parta2.data.synthetic.lidar import Lidar, LidarConfig
+    from parta2.data.synthetic.primitives import PrimitiveSet
+
+    lidar = Lidar(LidarConfig(dropout=0.0, far_dropout=0.0, grazing_dropout=0.5, max_range=200))
+    scan = lidar.scan(PrimitiveSet.empty(), GroundModel(z0=-1.73), np.random.default_rng(0))
+    d = lidar.ray_dir
+    hits = (d[:, 2] < 0) & (1.73 / -np.minimum(d[:, 2], -1e-9) < 200)
+    kept = np.zeros(len(d), bool)
+    kept[scan.point_ray] = True
+    cos = -d[:, 2]
+    steep, flat = hits & (cos > 0.35), hits & (cos < 0.1)
+    for sel in (steep, flat):
+        want = 1.0 - 0.5 * ((1.0 - cos[sel]) ** 4).mean()
+        assert kept[sel].mean() == pytest.approx(want, abs=0.015)
+    assert kept[steep].mean() > 0.9 and kept[flat].mean() < 0.65

@@ -15,8 +15,10 @@ ray wins (objects against the analytic ground of ``ground.GroundModel``).
 
 The return model: Gaussian range noise (sigma 2 cm, the HDL-64E's spec,
 truncated at 2 sigma so points stay inside the 5 cm label margin),
-random dropout (a base rate, a per-material rate for glass, and a
-range-dependent rate that grows for dark far surfaces), and intensity =
+random dropout (a base rate, a per-material rate for glass, a
+range-dependent rate that grows for dark far surfaces, and an incidence-dependent
+rate that grows at grazing angles, ``grazing_dropout * (1 - cos)^4``: far road and
+faces seen edge-on return less), and intensity =
 reflectivity x (0.3 + 0.7 cos(incidence)) with multiplicative noise, clipped
 to [0, 1] and quantised to 0.01 as in KITTI's files.
 
@@ -66,6 +68,7 @@ class LidarConfig:
     noise_clip: float = 2.0  # Gaussian truncated at this many sigma (inside the label margin)
     dropout: float = 0.03  # base probability of no return
     far_dropout: float = 0.35  # extra no-return probability at max range for a black surface
+    grazing_dropout: float = 0.1  # extra no-return probability at 90 deg incidence
     intensity_noise: float = 0.1  # relative sigma
 
 
@@ -214,7 +217,7 @@ class Lidar:
         valid = np.isfinite(t)
         t_safe = np.where(valid, t, 0.0)
         p_drop = cfg.dropout + extra_drop + cfg.far_dropout * (t_safe / cfg.max_range) ** 2 * (
-            1.0 - refl)
+            1.0 - refl) + cfg.grazing_dropout * (1.0 - cos) ** 4
         t_noisy = t_safe + noise
         keep = valid & (u_drop >= p_drop) & (t_noisy > 0.0) & (t_noisy <= cfg.max_range)
         idx = np.nonzero(keep)[0]
