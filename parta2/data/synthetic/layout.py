@@ -50,8 +50,8 @@ BURY = 0.5  # m: buildings/walls reach this far below ground, so slopes leave no
 P_CURVED, CURVE_RADIUS = 0.45, (70.0, 700.0)  # share of curved roads; radius (log-uniform)
 P_EGO_OFF_AXIS, EGO_OFF_AXIS = 0.25, 0.5  # ego yaw to the road: N(0, 0.04) or U(+-0.5) rad
 P_CROSS = (0.5, 0.25)  # first / second side street
-P_LOT = 0.25  # a car park behind one sidewalk
-PARKING_MODES = {"parallel": (0.7, 2.2), "angled": (0.18, 5.4), "perpendicular": (0.12, 5.2)}
+P_LOT = 0.15  # a car park behind one sidewalk
+PARKING_MODES = {"parallel": (0.8, 2.2), "angled": (0.12, 5.4), "perpendicular": (0.08, 5.2)}
 P_PARKED_ASKEW, PARKED_ASKEW = 0.15, (np.deg2rad(10.0), np.deg2rad(30.0))
 
 
