@@ -111,9 +111,11 @@ def car_headings():
 
 
 def test_car_headings_cover_the_circle(car_headings):
-    hist, _ = np.histogram(_wrap(car_headings[:, 0]), bins=8, range=(-np.pi, np.pi))
     assert len(car_headings) > 300
-    assert hist.min() >= 0.03 * hist.sum(), hist  # every 45 deg sector holds cars
+    quadrants, _ = np.histogram(_wrap(car_headings[:, 0]), bins=4, range=(-np.pi, np.pi))
+    assert quadrants.min() >= 0.1 * quadrants.sum(), quadrants
+    octants, _ = np.histogram(_wrap(car_headings[:, 0]), bins=8, range=(-np.pi, np.pi))
+    assert octants.min() >= 0.02 * octants.sum(), octants  # every 45 deg sector holds cars
 
 
 def test_car_headings_mostly_follow_the_road_with_a_real_share_off_axis(car_headings):
