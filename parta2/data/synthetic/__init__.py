@@ -5,9 +5,10 @@
 - ``simulate_frame(seed, index) -> SimFrame``: one frame in memory;
   ``simulate_scene(scene, seed)`` scans a hand-built ``Scene`` (``simulate``).
 - Building blocks: ``primitives`` (boxes, cylinders, ellipsoids and their ray
-  intersections), ``ground`` (sloped rough road with kerbs and markings),
-  ``lidar`` (the HDL-64E ray caster), ``objects`` (cars, vans, trucks,
-  pedestrians, cyclists, clutter), ``scene`` (placement without collisions),
+  intersections), ``ground`` (sloped rough ground, straight or curved road,
+  side streets, kerbs and markings), ``lidar`` (the HDL-64E ray caster),
+  ``objects`` (cars of five body types, vans, trucks, pedestrians, cyclists,
+  clutter; sizes from KITTI statistics), ``scene`` (placement without collisions),
   ``layout`` (random street scenes), ``labels`` (2D boxes, truncation,
   occlusion, alpha, DontCare), ``calib`` (KITTI 2011_09_26 calibration).
 """
