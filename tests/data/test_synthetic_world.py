@@ -208,3 +208,31 @@ def test_dropout_grows_at_grazing_incidence():
         want = 1.0 - 0.5 * ((1.0 - cos[sel]) ** 4).mean()
         assert kept[sel].mean() == pytest.approx(want, abs=0.015)
     assert kept[steep].mean() > 0.9 and kept[flat].mean() < 0.65
+
+
+def test_parked_cars_in_bays_point_to_their_kerb():
+    """Angled and perpendicular bays: a car driven in nose first points to the right of
+    its side's traffic direction, i.e. towards the kerb (v decreases on the right side,
+    increases on the left)."""
+    from parta2.data.synthetic import layout
+
+    seen = 0
+    for i in range(60):
+        rng = np.random.default_rng(i)
+        g = layout._ground(rng)
+        st = _Street(rng, g)
+        if {st.mode_r, st.mode_l} == {"parallel"}:
+            continue
+        scene = Scene(g)
+        st.lot = None
+        layout._kerb_parking(rng, st, layout._Placer(scene))
+        for o in scene.objects:
+            u, v = g.to_road(o.box[0], o.box[1])
+            rel = _wrap(o.box[6] - g.road_heading(u))
+            right = v < g.v_mid
+            mode = st.mode_r if right else st.mode_l
+            if mode == "angled":  # never reversed in: always nose to the kerb
+                toward_v = np.sin(rel)
+                assert (toward_v < -0.5) if right else (toward_v > 0.5)
+                seen += 1
+    assert seen > 20

@@ -282,11 +282,12 @@ def _kerb_parking(rng, st: _Street, put: _Placer) -> None:
                 v = v_c + float(rng.normal(0, 0.1))
             else:
                 t = _target_template(rng, {"Car": 0.94, "Van": 0.06})
-                if mode == "angled":  # nose towards the kerb, in the traffic direction
-                    heading = traffic - side * alpha
+                # nose towards the kerb (to the right of the side's traffic direction)
+                if mode == "angled":  # driven in along the traffic direction
+                    heading = traffic - alpha
                     pitch = t.box_size[1] / np.sin(alpha) + 0.3
-                else:  # perpendicular, nose in or out
-                    heading = traffic - side * np.pi / 2 + (np.pi if rng.random() < 0.3 else 0.0)
+                else:  # perpendicular, nose in or (reversed in) out
+                    heading = traffic - np.pi / 2 + (np.pi if rng.random() < 0.3 else 0.0)
                     pitch = t.box_size[1] + 0.3
                 heading += float(rng.normal(0, 0.05))
                 v = v_c + float(rng.normal(0, 0.15))
@@ -308,7 +309,9 @@ def _car_park(rng, st: _Street, put: _Placer) -> None:
     if depth > 13.0:
         rows.append(front - side * (depth - 2.8))
     for row, v in enumerate(rows):
-        toward = -side if row == 0 else side  # into the bay from the aisle
+        # driven in from the aisle between the rows: the front row's noses point to the road
+        # (+v on the right side, side = +1), the back row's away from it
+        toward = side if row == 0 else -side
         pitch = 2.6 / np.sin(angle)
         u = u0 + pitch / 2
         while u < u1 - pitch / 2:
