@@ -6,7 +6,8 @@ class in the same frame (greedy by score, 3D IoU >= ``MATCH_IOU``), then
 
 - ``median_heading_error``: median |wrapped(pred yaw - label yaw)| of the matches
   (radians, in [0, pi]); ``share_flipped``: matches more than 90 deg off (a box
-  that fits but points backwards);
+  that fits but points backwards); ``median_axis_error``: the same with the
+  direction ignored (in [0, pi/2]: how well the box's axis is found);
 - ``size_std_ratio``: std of the matched predictions' l, w, h over the std of the
   matched labels' (1: the detector reproduces the size spread; ~0: it predicts one
   size for all, the anchor's; the issue's target is >= 0.5);
@@ -80,13 +81,14 @@ def heading_size_report(gt_annos: Sequence, det_annos: Sequence, cls: str = "Car
                  "match_iou": min_iou, "min_score": min_score}
     if len(gt_m) == 0:
         return out | {"median_heading_error": None, "share_flipped": None,
-                      "size_std_ratio": None}
+                      "median_axis_error": None, "size_std_ratio": None}
     err = np.abs(np.angle(np.exp(1j * (det_m[:, 6] - gt_m[:, 6]))))
     gt_std = gt_m[:, 3:6].std(0)
     ratio = det_m[:, 3:6].std(0) / np.where(gt_std > 0, gt_std, np.nan)
     return out | {
         "median_heading_error": float(np.median(err)),
         "share_flipped": float((err > np.pi / 2).mean()),
+        "median_axis_error": float(np.median(np.minimum(err, np.pi - err))),
         "size_std_ratio": dict(zip("lwh", (float(r) for r in ratio))),
         "label_size_std": dict(zip("lwh", (float(v) for v in gt_all[:, 3:6].std(0)))),
         "pred_size_std": dict(zip("lwh", (float(v) for v in det_m[:, 3:6].std(0)))),

@@ -44,6 +44,7 @@ def test_report_measures_heading_error_flips_and_size_spread():
     assert r["labels"] == 40 and r["matched"] == 40
     assert r["share_flipped"] == pytest.approx(0.1)
     assert 0.01 < r["median_heading_error"] < 0.06
+    assert 0.01 < r["median_axis_error"] < 0.06  # the flipped ones fit the axis
     for k in "lwh":
         assert r["size_std_ratio"][k] == pytest.approx(0.5, rel=1e-6)
 
