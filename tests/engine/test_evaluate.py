@@ -93,7 +93,9 @@ def test_oracle_scores_perfectly(synth_root, tmp_path):
     assert saved["flat"] == res["flat"] and (tmp_path / "kitti_table.txt").is_file()
     assert res["recall"]["Car"]["num_gt"] > 0
     for cls, rec in res["recall"].items():
-        assert rec["recall"]["0.7"]["10"] == pytest.approx(100.0), cls
+        # every GT box is proposed; 100 RoIs hold them all (a frame of the varied synthetic
+        # world can have more than 10 Cars, so the top 10 need not)
+        assert rec["recall"]["0.7"]["100"] == pytest.approx(100.0), cls
     assert res["part_error"]["Car"]["mean"] == pytest.approx(0.0, abs=1e-6)
     # each detection is a GT label again; score the GT labels with the same scores
     gt_annos, as_dets = [], []
