@@ -1,7 +1,9 @@
 """Benchmark of the exported detector: eager torch, the torch.export program, ONNX Runtime
 and OpenVINO (and, asked for, torch.compile), side by side, at 1 and 2 threads.
 
-The model is ``configs/parta2_anchor_kitti.yaml`` (KITTI scale) with random weights (seed 0;
+The model is ``configs/parta2_anchor_kitti.yaml`` (KITTI scale; ``--config
+configs/parta2_free_kitti.yaml`` for Part-A2-free) with random weights (seed 0, BN statistics
+from one eval pass on the warm-up frame so that activations have a trained model's scale;
 scores thresholded at 0 so that every stage works at full size: 100 RoIs, 100 detections
 at most), or ``--checkpoint`` a trained one. Input: frames of the synthetic 64-beam world
 cropped to the camera's field of view as KITTI frames are (the exported graph has no
@@ -10,7 +12,8 @@ calibration input; the crop is done before, as ``ExportedDetector`` does), point
 Each backend runs the same frames after one warm-up; the figure is the median ms/frame of
 the whole graph (range crop, voxelisation, both stages, NMS), the points already in memory.
 Every backend's detections are compared with eager torch's (count, 3D IoU >= 0.999,
-|score| <= 1e-4): ``agree_<backend>`` is the share of frames that match.
+|score| <= 1e-4, labels; ``parta2.export.compare``): ``agree_<backend>`` is the share of
+frames that match box for box, ``boxes_matched_<backend>`` the share of boxes.
 
 Usage: ``python benchmarks/bench_export.py [--config CFG] [--checkpoint CKPT] [--frames 5] [--varied]
 [--threads 1 2] [--backends eager compile torch-export onnxruntime openvino]``.
@@ -60,21 +63,6 @@ def _frames(n: int, cfg, varied: bool = False) -> list[np.ndarray]:
     return out
 
 
-def _agree(ref, boxes, scores, labels) -> bool:
-    from parta2.geometry import iou_3d
-
-    boxes, scores = torch.as_tensor(boxes).double(), torch.as_tensor(scores).float()
-    if boxes.shape[0] != len(ref.boxes):
-        return False
-    if not len(boxes):
-        return True
-    iou = iou_3d(ref.boxes.double(), boxes)
-    best = iou.argmax(1)
-    return (len(set(best.tolist())) == len(best) and float(iou.max(1).values.min()) >= 0.999
-            and float((ref.scores - scores[best]).abs().max()) <= 1e-4
-            and bool((ref.labels == torch.as_tensor(labels).long()[best]).all()))
-
-
 def _runner(name: str, det: Detector, files: dict, threads: int):
     """(callable points -> (boxes, scores, labels)) of a backend at ``threads``."""
     if name in ("eager", "compile"):
@@ -105,6 +93,8 @@ def main(argv: list[str] | None = None) -> dict:
                     help="frames of varied size (40 points, 16/32/64 beams) for the comparison")
     args = ap.parse_args(argv or [])
     from parta2.engine.build import model_from_checkpoint
+    from parta2.engine.precise_bn import calibrate_bn_in_eval
+    from parta2.export.compare import matched_boxes, same_detections
     from parta2.export.exporter import export_detector
     from parta2.model.builder import build_model as build_parta2
 
@@ -117,6 +107,8 @@ def main(argv: list[str] | None = None) -> dict:
         model = build_parta2(cfg.model, cfg.class_names)
     det = Detector(model.eval(), cfg)
     frames = _frames(args.frames + 1, cfg, args.varied)
+    if not args.checkpoint:  # else activations shrink to ~1e-7 and every score ties at 0.5
+        calibrate_bn_in_eval(model, lambda: det.detect(frames[0]))
     result: dict = {"points_per_frame": int(statistics.median(len(p) for p in frames))}
     have = {"onnxruntime": ["onnxruntime", "onnx", "onnxscript"],
             "openvino": ["openvino", "onnx", "onnxscript"]}
@@ -146,19 +138,22 @@ def main(argv: list[str] | None = None) -> dict:
             torch.set_num_threads(n)
             for b in backends:
                 run = _runner(b, det, files, n)
-                times, agree = [], 0
+                times, agree, boxes, total = [], 0, 0, 0
                 with torch.no_grad():
                     run(frames[0])  # warm-up (compile: the compilation)
                     for pts, ref in zip(frames[1:], refs):
                         t0 = time.perf_counter()
                         out = run(pts)
                         times.append(1000 * (time.perf_counter() - t0))
-                        agree += _agree(ref, *out)
+                        agree += same_detections(ref, *out)
+                        boxes += matched_boxes(ref, *out)
+                        total += max(len(ref.boxes), torch.as_tensor(out[1]).numel())
                 ms = statistics.median(times)
                 result[f"ms_per_frame_{b}_t{n}"] = ms
                 result[f"agree_{b}"] = agree / len(refs)
+                result[f"boxes_matched_{b}"] = boxes / max(total, 1)
                 print(f"{b:>13}, {n} thread(s): {ms:8.0f} ms/frame (frames {len(times)}, "
-                      f"agree {agree}/{len(refs)})", flush=True)
+                      f"agree {agree}/{len(refs)}, boxes matched {boxes}/{total})", flush=True)
         torch.set_num_threads(threads_before)
     for k, v in result.items():
         print(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")

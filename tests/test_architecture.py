@@ -6,7 +6,8 @@ Every ``import`` statement of ``parta2/`` counts, function-local ones included
 own layer's package and the layers below; siblings of one rank do not import
 each other):
 
-    0  version, errors, machine        leaves: the version string, error types, the CPU's name
+    0  version, errors, machine,       leaves: the version string, error types, the CPU's name,
+       capture                         whether a graph is being captured
     1  config, structures              config machinery; Frame/Batch/Detections dataclasses
     2  geometry                        box maths
     3  sparse, ops                     sparse conv engine; voxelize, RoI-aware pooling
@@ -30,7 +31,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "parta2"
 
 RANKS = {
-    "version": 0, "errors": 0, "machine": 0,
+    "version": 0, "errors": 0, "machine": 0, "capture": 0,
     "config": 1, "structures": 1,
     "geometry": 2,
     "sparse": 3, "ops": 3,

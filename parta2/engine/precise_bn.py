@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterable
 import torch
 from torch import nn
 
-__all__ = ["bn_layers", "update_bn_stats"]
+__all__ = ["bn_layers", "calibrate_bn_in_eval", "update_bn_stats"]
 
 
 def bn_layers(model: nn.Module) -> list[nn.modules.batchnorm._BatchNorm]:
@@ -103,3 +103,35 @@ def update_bn_stats(model: nn.Module, batches: Iterable, forward: Callable | Non
             bn.running_mean.copy_(mean[k])
             bn.running_var.copy_(var[k])
     return n
+
+
+@torch.no_grad()
+def calibrate_bn_in_eval(model: nn.Module, forward: Callable[[], object]) -> int:
+    """Set every BN layer's running statistics to those of its own input in one eval-mode
+    call of ``forward()`` (no targets needed), so that each layer normalises what reaches it.
+
+    For untrained models in tests and benchmarks: with random weights and the initial
+    statistics (mean 0, variance 1) activations shrink layer by layer — to ~1e-7 at the
+    RoI head of the demo architecture — and every score ends up tied at 0.5, where float
+    rounding, not the model, decides the order. Statistics come from one call (a layer's
+    channels over all rows, or all pixels); a layer whose input has fewer than 2 rows keeps
+    its own. Returns the number of layers set.
+    """
+    done = []
+
+    def set_stats(bn, args):
+        x = args[0]
+        if x.shape[0] < 2 or bn in done:
+            return
+        dims = [0, *range(2, x.dim())]
+        bn.running_mean.copy_(x.mean(dims))
+        bn.running_var.copy_(x.var(dims, unbiased=False))
+        done.append(bn)
+
+    handles = [bn.register_forward_pre_hook(set_stats) for bn in bn_layers(model)]
+    try:
+        forward()
+    finally:
+        for h in handles:
+            h.remove()
+    return len(done)

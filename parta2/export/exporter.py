@@ -71,9 +71,6 @@ def export_detector(model: nn.Module, cfg: Config, fmt: str, out: str | Path,
     ``"torch-export"``). The file is written atomically. Returns ``out``."""
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {fmt!r}")
-    if getattr(getattr(model, "cfg", None), "variant", "anchor") != "anchor":
-        raise ValueError("export supports Part-A2-anchor models; this is a Part-A2-free model, "
-                         "whose point head and bin decoder are not graph-capturable yet")
     out = Path(out)
     example = example_points(cfg) if example is None else example
     ep = _export_program(model, cfg, example)

@@ -12,7 +12,7 @@ applies it before the graph, as ``Detector`` does).
 Run under ``parta2.sparse.use_backend("gather")`` (what :func:`export_detector` does) so
 that the sparse convolutions are the graph-friendly engine; the data-dependent steps that
 change form while exporting (NMS, voxel cap, RoI pooling bookkeeping) branch on
-``torch.compiler.is_exporting()`` and compute the same results as the eager path.
+``parta2.capture.capturing()`` and compute the same results as the eager path.
 """
 
 from __future__ import annotations

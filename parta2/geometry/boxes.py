@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from parta2.capture import capturing
+
 __all__ = [
     "limit_period",
     "rotate_points_z",
@@ -53,7 +55,7 @@ def check_boxes(boxes: Any, fn: str, name: str, allow_negative_size: bool = Fals
         raise ValueError(f"{fn}: argument '{name}' must be (N,7), got {_shape(boxes)}")
     if not boxes.is_floating_point():
         raise ValueError(f"{fn}: argument '{name}' must be a floating tensor, got {boxes.dtype}")
-    if torch.compiler.is_exporting():  # value checks are data-dependent branches
+    if capturing():  # value checks are data-dependent branches
         return boxes
     if boxes.numel() and not bool(torch.isfinite(boxes).all()):
         raise ValueError(f"{fn}: argument '{name}' contains non-finite values (nan/inf)")
@@ -71,6 +73,8 @@ def check_points(points: Any, fn: str, name: str, min_cols: int = 3) -> Tensor:
         raise ValueError(f"{fn}: argument '{name}' must be {want}, got {_shape(points)}")
     if not points.is_floating_point():
         raise ValueError(f"{fn}: argument '{name}' must be a floating tensor, got {points.dtype}")
+    if capturing():
+        return points
     if points.numel() and not bool(torch.isfinite(points[:, :min_cols]).all()):
         raise ValueError(f"{fn}: argument '{name}' contains non-finite values (nan/inf)")
     return points

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from parta2.capture import capturing
 from parta2.geometry.boxes import check_points, limit_period, points_to_box_frame
 
 __all__ = [
@@ -64,7 +65,7 @@ def _check_last7(t: Tensor, fn: str, name: str, finite: bool = True) -> None:
         raise ValueError(f"{fn}: argument '{name}' must be (...,7), got {got}")
     if not t.is_floating_point():
         raise ValueError(f"{fn}: argument '{name}' must be a floating tensor, got {t.dtype}")
-    if finite and not torch.compiler.is_exporting() and t.numel() and not bool(
+    if finite and not capturing() and t.numel() and not bool(
             torch.isfinite(t).all()):
         raise ValueError(f"{fn}: argument '{name}' contains non-finite values (nan/inf)")
 

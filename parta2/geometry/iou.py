@@ -31,6 +31,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from parta2.capture import capturing
 from parta2.geometry.boxes import check_boxes, limit_period, points_to_box_frame
 
 __all__ = [
@@ -113,7 +114,7 @@ def _clip_slab(c: Tensor, o: Tensor, n: Tensor, h: Tensor) -> tuple[Tensor, Tens
     out_m = torch.stack([keep, any_x, x_lo & x_hi], 2)  # (P, K, 3) slot order along the edge
     out_c, out_o, out_m = out_c.view(P, 3 * K), out_o.view(P, 3 * K), out_m.view(P, 3 * K)
     n_new = out_m.sum(dim=1)
-    if torch.compiler.is_exporting():  # no data-dependent width: each slab adds <= 4 vertices
+    if capturing():  # no data-dependent width: each slab adds <= 4 vertices
         k_new = K + 4
     else:
         k_new = max(int(n_new.max()), 1) if P else 1
@@ -191,7 +192,7 @@ def _intersection_f64(
         inter = torch.where(skipped, ub, inter)
         todo = todo & ~skipped
     idx = todo.nonzero(as_tuple=True)[0]
-    if torch.compiler.is_exporting() or idx.numel():
+    if capturing() or idx.numel():
         area = _clip_area(bx[idx], by[idx], hxa[idx], hya[idx])
         inter[idx] = torch.minimum(area.clamp_min(0), ub[idx])
     return inter, skipped
@@ -217,7 +218,7 @@ def pair_iou_bev_exceeds(a: Tensor, b: Tensor, threshold: Tensor | float) -> Ten
     threshold are never clipped. ``threshold`` is a float or a (P,) tensor.
     Internal helper for NMS; no validation.
     """
-    if torch.compiler.is_exporting():  # one chunk: no loop over a data-dependent count
+    if capturing():  # one chunk: no loop over a data-dependent count
         pa, pb = a.double(), b.double()
         thr_all = (torch.full((a.shape[0],), float(threshold), dtype=torch.float64, device=a.device)
                    if not isinstance(threshold, Tensor) else threshold.double())

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from parta2.capture import capturing
 from parta2.geometry.boxes import check_boxes
 from parta2.geometry.iou import candidate_pairs, pair_iou_bev_exceeds
 
@@ -244,7 +245,7 @@ def nms_bev_graph(boxes: Tensor, scores: Tensor, iou_threshold: float, post_max:
     def norm(x: Tensor, y: Tensor) -> Tensor:  # hypot, in ops ONNX has
         return torch.sqrt(x * x + y * y)
 
-    if torch.compiler.is_exporting():
+    if capturing():
         order = stable_descending_order(scores.detach())
     else:
         order = torch.sort(scores.detach(), descending=True, stable=True).indices
@@ -282,7 +283,7 @@ def nms_bev_graph(boxes: Tensor, scores: Tensor, iou_threshold: float, post_max:
     alive = torch.ones(b.shape[0], dtype=torch.bool, device=b.device)
     picks = torch.zeros(post_max, dtype=torch.int64, device=b.device)
     n = torch.zeros((), dtype=torch.int64, device=b.device)
-    if post_max > 0 and torch.compiler.is_exporting():
+    if post_max > 0 and capturing():
         alive, picks, n = while_loop(live, step, (alive, picks, n))
     else:  # eagerly: the same rounds as a Python loop (while_loop would compile its body)
         while post_max > 0 and bool(live(alive, picks, n)):

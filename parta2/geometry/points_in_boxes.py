@@ -21,6 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from parta2.capture import capturing
 from parta2.geometry.boxes import check_boxes, check_points, points_to_box_frame
 
 __all__ = [
@@ -76,7 +77,7 @@ def points_in_boxes_pairs(points: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor
 
 def _pairs(points: Tensor, boxes: Tensor) -> tuple[Tensor, Tensor]:
     pt_idx, box_idx = box_candidates(points, boxes, POINT_IN_BOX_EPS)
-    if not torch.compiler.is_exporting() and pt_idx.numel() == 0:
+    if not capturing() and pt_idx.numel() == 0:
         return pt_idx, box_idx
     bxs = boxes.double()
     q = points_to_box_frame(points.index_select(0, pt_idx).double(), bxs, box_idx)  # (P, 3) float64
@@ -105,7 +106,7 @@ def box_candidates(points: Tensor, boxes: Tensor, margin: float = POINT_IN_BOX_E
         ``(point_idx, box_idx)``: (P,) int64 each, grouped by box (ascending), within a box
         by BEV row then column. Unvalidated; not differentiable.
     """
-    if torch.compiler.is_exporting():
+    if capturing():
         return _dense_candidates(points, boxes, margin)
     device = points.device
     empty = torch.zeros(0, dtype=torch.long, device=device)

@@ -110,8 +110,9 @@ class FreeHead(nn.Module):
 
         The class is the argmax of the multi-class segmentation, the score its probability.
         """
-        probs = torch.sigmoid(points.seg_logits.detach().float())  # (P, K)
-        scores, cls = probs.max(dim=1)
+        # argmax of the logits, not of the probabilities: sigmoid saturates to equal values
+        logits, cls = points.seg_logits.detach().float().max(dim=1)  # (P,)
+        scores = torch.sigmoid(logits)
         coords = points.coords.detach().float()
         sizes = self.mean_sizes[cls].to(coords.dtype)
         if self.residual:

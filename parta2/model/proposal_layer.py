@@ -15,6 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from parta2.capture import capturing
 from parta2.geometry import nms_bev, nms_bev_multiclass
 from parta2.geometry.nms import nms_bev_graph
 from parta2.model.config import NMSConfig, ProposalConfig
@@ -36,7 +37,7 @@ def select_proposals(boxes: Tensor, scores: Tensor, labels: Tensor, cfg: NMSConf
     ok = torch.isfinite(scores) & torch.isfinite(boxes).all(dim=1) & (boxes[:, 3:6] > 0).all(dim=1)
     ok &= scores >= cfg.score_threshold
     idx = torch.nonzero(ok).squeeze(1)
-    if torch.compiler.is_exporting():
+    if capturing():
         return idx[nms_bev_graph(boxes[idx], scores[idx], float(cfg.iou_threshold), cfg.post_max,
                                  labels[idx] if multiclass else None, pre_max=cfg.pre_max)]
     if idx.numel() == 0:
@@ -86,7 +87,7 @@ class ProposalLayer(nn.Module):
         roi_labels = torch.zeros(batch_size, r, dtype=torch.int64, device=boxes.device)
         for b in range(batch_size):
             rows = torch.nonzero(batch_idx == b).squeeze(1)
-            if not torch.compiler.is_exporting() and rows.numel() == 0:
+            if not capturing() and rows.numel() == 0:
                 continue
             keep = rows[select_proposals(boxes[rows], scores[rows], labels[rows], mode,
                                          self.cfg.multiclass_nms)]

@@ -58,6 +58,7 @@ import torch
 from torch import Tensor, nn
 
 from parta2 import sparse as sp
+from parta2.capture import capturing
 from parta2.geometry import enlarge_boxes, nms_bev, nms_bev_multiclass, points_to_box_frame
 from parta2.geometry.nms import nms_bev_graph
 from parta2.model.backbone import NormConfig, subm
@@ -110,7 +111,7 @@ class RoIPredictions:
 
 
 def _check_sorted(roi_batch: Tensor) -> None:
-    if torch.compiler.is_exporting():
+    if capturing():
         return
     if roi_batch.numel() > 1 and not bool((roi_batch[1:] >= roi_batch[:-1]).all()):
         raise ValueError("RoIs must be sorted by frame (roi_batch non-decreasing)")
@@ -157,7 +158,7 @@ def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch
     parts, feats, occs = [], [], []
     for b in range(batch_size):
         rois_b = pool_boxes[roi_batch == b]
-        if not torch.compiler.is_exporting() and rois_b.shape[0] == 0:
+        if not capturing() and rois_b.shape[0] == 0:
             continue
         rows = torch.nonzero(points.batch_idx == b).squeeze(1)
         xyz = points.coords.index_select(0, rows).to(rois_b.dtype)
@@ -229,7 +230,7 @@ class SparseAggregation(nn.Module):
         occ = pooled.occupied
         r = occ.shape[0]
         idx = occ.nonzero()  # (U, 4) [roi, x, y, z]
-        if torch.compiler.is_exporting():
+        if capturing():
             idx = _graph_sites(idx, r, self.empty_rois)
         elif self.empty_rois == "dummy_sites" and idx.shape[0] < 3:
             idx = torch.zeros(r, 4, dtype=idx.dtype, device=idx.device)
@@ -373,7 +374,7 @@ class RoIHead(nn.Module):
         b_idx, r_idx = torch.nonzero(proposals.valid, as_tuple=True)  # frame-major order
         rois = proposals.rois[b_idx, r_idx]
         labels = proposals.roi_labels[b_idx, r_idx]
-        if not torch.compiler.is_exporting() and rois.shape[0] == 0:
+        if not capturing() and rois.shape[0] == 0:
             boxes, scores = rois, rois.new_zeros(0)
         else:
             preds = self.predict(points, rois, labels, b_idx, batch.batch_size)
@@ -401,7 +402,7 @@ def postprocess(boxes: Tensor, scores: Tensor, labels: Tensor, batch_idx: Tensor
     dets = []
     for b in range(batch_size):
         idx = torch.nonzero(ok & (batch_idx == b)).squeeze(1)
-        if torch.compiler.is_exporting():
+        if capturing():
             keep = nms_bev_graph(boxes[idx], scores[idx], cfg.nms_threshold, cfg.max_detections,
                                  labels[idx] if cfg.multiclass_nms else None)
             idx = idx[keep]

@@ -48,6 +48,7 @@ from typing import NamedTuple
 
 import torch
 
+from parta2.capture import capturing
 from parta2.geometry.boxes import points_to_box_frame
 from parta2.geometry.points_in_boxes import box_candidates
 
@@ -256,7 +257,7 @@ def _inside_pairs(rois, points, size):
 
 def _check_pairs(roi_idx, pt_idx, cell, num_rois: int, num_points: int, size) -> None:
     """Precomputed pairs must index these RoIs, points and grid."""
-    if torch.compiler.is_exporting() or roi_idx.numel() == 0:
+    if capturing() or roi_idx.numel() == 0:
         return
     too_big = [int(roi_idx.max()) >= num_rois, int(pt_idx.max()) >= num_points]
     too_big += [int(cell[:, k].max()) >= size[k] for k in range(3)]
@@ -293,7 +294,7 @@ def _check_rois_points(rois, points) -> None:
         raise ValueError(f"points must be a floating-point tensor, got {points.dtype}")
     if rois.device != points.device:
         raise ValueError(f"rois are on {rois.device}, points on {points.device}")
-    if not torch.compiler.is_exporting() and rois.shape[0]:
+    if not capturing() and rois.shape[0]:
         if not bool(torch.isfinite(rois).all()):
             raise ValueError("rois must be finite (found NaN or inf)")
         if not bool((rois[:, 3:6] > 0).all()):

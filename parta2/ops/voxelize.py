@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from parta2.capture import capturing
+
 __all__ = ["VoxelizeResult", "voxelize", "voxel_centers", "grid_shape"]
 
 
@@ -134,7 +136,7 @@ def voxelize(
     inverse = torch.cumsum(first.long(), 0) - 1  # (N',) voxel of each sorted point
     vox_keys = key_sorted[starts]  # (V0,)
     rank = torch.arange(key_sorted.shape[0], device=device) - starts[inverse]  # (N',)
-    exporting = torch.compiler.is_exporting()
+    exporting = capturing()
     num_vox = vox_keys.shape[0] if exporting else int(vox_keys.shape[0])
 
     keep_vox = None

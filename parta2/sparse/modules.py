@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from parta2.capture import capturing
+
 from . import backend as _backend
 from . import gather as _gather
 from .functional import sparse_conv, sparse_max_pool
@@ -292,7 +294,7 @@ class SparseInverseConv3d(_SparseConvBase):
             raise ValueError(f"kernel {self.kernel_size} differs from the paired "
                              f"convolution's {entry.kernel_size}")
         if x.indices is not entry.out_indices and (
-                torch.compiler.is_exporting() or not _same_sites(x.indices, entry.out_indices)):
+                capturing() or not _same_sites(x.indices, entry.out_indices)):
             raise ValueError(f"SparseInverseConv3d(indice_key={key!r}): the input sites are not "
                              "the output sites of the paired SparseConv3d")
         feats = _gather.table_conv(x.features, self.weight, self.bias,
@@ -354,6 +356,6 @@ class SparseSequential(SparseModule, nn.Sequential):
         for module in self:
             if isinstance(module, SparseModule) or not isinstance(x, SparseTensor):
                 x = module(x)
-            elif torch.compiler.is_exporting() or x.features.shape[0]:
+            elif capturing() or x.features.shape[0]:
                 x = x.replace_feature(module(x.features))
         return x

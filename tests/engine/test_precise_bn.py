@@ -68,3 +68,26 @@ def test_gradients_and_parameters_untouched():
     update_bn_stats(model, [torch.randn(4, 3) for _ in range(2)])
     assert all(torch.equal(a, b) for a, b in zip(params, model.parameters()))
     assert all(p.grad is None for p in model.parameters())
+
+
+def test_calibrate_in_eval_normalises_each_layer_on_its_own_input():
+    from parta2.engine.precise_bn import calibrate_bn_in_eval
+
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(8, 16), nn.BatchNorm1d(16), nn.ReLU(),
+                        nn.Linear(16, 4), nn.BatchNorm1d(4)).eval()
+    x = 3.0 + 5.0 * torch.randn(64, 8)
+    with torch.no_grad():  # the initial statistics do not normalise
+        assert float((net(x).var(0, unbiased=False) - 1).abs().max()) > 0.2
+    assert calibrate_bn_in_eval(net, lambda: net(x)) == 2
+    assert not net.training
+    with torch.no_grad():
+        y, z = net(x), net[:2](x)
+    torch.testing.assert_close(y.mean(0), torch.zeros(4), atol=1e-4, rtol=0)
+    torch.testing.assert_close(y.var(0, unbiased=False), torch.ones(4), atol=1e-3, rtol=0)
+    # the first layer was set from its own input, before the second ran
+    torch.testing.assert_close(z.var(0, unbiased=False), torch.ones(16), atol=1e-3, rtol=0)
+    before = net[1].running_mean.clone()
+    assert calibrate_bn_in_eval(net, lambda: net(x[:1])) == 0  # one row: statistics kept
+    assert torch.equal(net[1].running_mean, before)
+    assert not net[1]._forward_pre_hooks  # hooks removed

@@ -1,0 +1,39 @@
+"""How many of an exported run's detections are the eager model's, box for box.
+
+A box matches when its pair (one to one, by highest 3D IoU) has 3D IoU >= ``min_iou``,
+a score within ``score_tol`` and the same label: the criterion the export tests and
+``benchmarks/bench_export.py`` hold every runtime to.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from parta2.geometry import iou_3d
+from parta2.structures import Detections
+
+__all__ = ["matched_boxes", "same_detections"]
+
+
+def matched_boxes(ref: Detections, boxes, scores, labels, min_iou: float = 0.999,
+                  score_tol: float = 1e-4) -> int:
+    """The number of ``ref``'s boxes that ``boxes`` (K, 7), ``scores`` (K,), ``labels`` (K,)
+    (tensors or arrays, LiDAR frame) reproduce; each output box pairs with one ``ref`` box."""
+    boxes = torch.as_tensor(boxes).double().reshape(-1, 7)
+    scores = torch.as_tensor(scores).double().reshape(-1)
+    labels = torch.as_tensor(labels).long().reshape(-1)
+    if not len(ref.boxes) or not len(boxes):
+        return 0
+    iou = iou_3d(ref.boxes.double().cpu(), boxes)  # (K_ref, K)
+    used: set[int] = set()
+    for i, j in enumerate(iou.argmax(1).tolist()):
+        if (j not in used and float(iou[i, j]) >= min_iou and int(labels[j]) == int(ref.labels[i])
+                and abs(float(scores[j]) - float(ref.scores[i])) <= score_tol):
+            used.add(j)
+    return len(used)
+
+
+def same_detections(ref: Detections, boxes, scores, labels, **kw) -> bool:
+    """Every box matches (:func:`matched_boxes`) and the counts are equal."""
+    k = torch.as_tensor(scores).numel()
+    return k == len(ref.boxes) and matched_boxes(ref, boxes, scores, labels, **kw) == k
