@@ -29,6 +29,7 @@ from torch import Tensor
 from parta2.capture import capturing
 from parta2.geometry.boxes import check_boxes
 from parta2.geometry.iou import candidate_pairs, pair_iou_bev_exceeds
+from parta2.geometry.sort import stable_argsort
 
 __all__ = ["nms_bev", "nms_bev_multiclass", "nms_bev_graph", "stable_descending_order"]
 
@@ -210,15 +211,14 @@ def stable_descending_order(scores: Tensor) -> Tensor:
     """``torch.sort(scores, descending=True, stable=True).indices`` from exportable ops.
 
     Ties matter: boxes of empty space get identical scores. A first sort gives each score
-    its rank among the distinct values (descending); sorting ``rank * N + index`` (distinct
-    integers) then breaks ties by index whatever the sort's own tie rule (ONNX's sort has
-    no stable flag)."""
-    n = scores.shape[0]
+    its rank among the distinct values (descending); :func:`~parta2.geometry.sort.stable_argsort`
+    of the ranks then breaks ties by index whatever the first sort's own tie rule."""
     values, perm = torch.sort(scores, descending=True)
     new_value = torch.cat([torch.ones_like(values[:1], dtype=torch.bool),
                            values[1:] != values[:-1]])
     rank = torch.zeros_like(perm).scatter_(0, perm, torch.cumsum(new_value.long(), 0) - 1)
-    return torch.sort(rank * n + torch.arange(n, device=scores.device)).indices
+    n = scores.shape[0]
+    return stable_argsort(rank, n - 1 if isinstance(n, int) else None)  # a static count: fewer rounds
 
 
 def nms_bev_graph(boxes: Tensor, scores: Tensor, iou_threshold: float, post_max: int,

@@ -51,6 +51,7 @@ import torch
 from parta2.capture import capturing
 from parta2.geometry.boxes import points_to_box_frame
 from parta2.geometry.points_in_boxes import box_candidates
+from parta2.geometry.sort import lexsort
 
 __all__ = ["INSIDE_MARGIN", "RoIPointPairs", "RoIPoolResult", "roi_point_pairs", "roiaware_pool3d"]
 
@@ -140,7 +141,7 @@ def roiaware_pool3d(
     if features.device != points.device:
         raise ValueError(f"features are on {features.device}, points on {points.device}")
 
-    num_rois, num_points, channels = rois.shape[0], points.shape[0], features.shape[1]
+    num_rois, channels = rois.shape[0], features.shape[1]
     cells_per_roi = size[0] * size[1] * size[2]
     if pairs is None:
         roi_idx, pt_idx, cell = _inside_pairs(rois, points, size)
@@ -150,7 +151,7 @@ def roiaware_pool3d(
                      size=size)
     lin = roi_idx * cells_per_roi + (cell[:, 0] * size[1] + cell[:, 1]) * size[2] + cell[:, 2]
     if max_points_per_voxel is not None:
-        lin, pt_idx = _keep_first_points(lin, pt_idx, num_points, max_points_per_voxel)
+        lin, pt_idx = _keep_first_points(lin, pt_idx, max_points_per_voxel)
 
     num_cells = num_rois * cells_per_roi
     device = features.device
@@ -216,10 +217,9 @@ def _avg_pool(features, pt_idx, cell_id, num_occupied):
     return total / count.unsqueeze(1)
 
 
-def _keep_first_points(lin, pt_idx, num_points, limit):
+def _keep_first_points(lin, pt_idx, limit):
     """Keep the ``limit`` lowest point indices of every linear cell ``lin`` (M,)."""
-    key = lin * max(num_points, 1) + pt_idx
-    key, order = torch.sort(key)
+    order = lexsort(lin, pt_idx)
     lin, pt_idx = lin[order], pt_idx[order]
     new_group = lin != torch.cat([lin[:1] - 1, lin[:-1]])  # (M,) first pair of each cell
     starts = new_group.nonzero().squeeze(1)

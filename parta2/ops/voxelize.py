@@ -34,6 +34,7 @@ import torch
 from torch import Tensor
 
 from parta2.capture import capturing
+from parta2.geometry.sort import stable_argsort
 
 __all__ = ["VoxelizeResult", "voxelize", "voxel_centers", "grid_shape"]
 
@@ -124,9 +125,8 @@ def voxelize(
     idx = idx_f[point_ids].long()  # (N', 3)
     key = (idx[:, 2] * ny + idx[:, 1]) * nx + idx[:, 0]  # (N',) linear (z, y, x) key
 
-    # sorting key * N + input index keeps the input order of the points of one voxel (a
-    # stable sort without relying on one: ONNX's sort has no stable flag)
-    order = torch.sort(key * max(points.shape[0], 1) + point_ids).indices
+    # stable: the points of one voxel keep their input order
+    order = stable_argsort(key, nx * ny * nz - 1)
     key_sorted = key[order]
     point_ids = point_ids[order]
     # runs of equal keys (written without unique_consecutive / bincount, which neither
@@ -134,10 +134,11 @@ def voxelize(
     first = key_sorted != torch.cat([key_sorted[:1] - 1, key_sorted[:-1]])  # (N',)
     starts = torch.nonzero(first).squeeze(1)  # (V0,) first sorted position of each voxel
     inverse = torch.cumsum(first.long(), 0) - 1  # (N',) voxel of each sorted point
-    vox_keys = key_sorted[starts]  # (V0,)
+    vox_idx = idx[order[starts]]  # (V0, 3) x, y, z (not decoded from the key: OpenVINO
+    # divides integers above 2**24 inexactly, and KITTI's grid has 92 M cells)
     rank = torch.arange(key_sorted.shape[0], device=device) - starts[inverse]  # (N',)
     exporting = capturing()
-    num_vox = vox_keys.shape[0] if exporting else int(vox_keys.shape[0])
+    num_vox = starts.shape[0] if exporting else int(starts.shape[0])
 
     keep_vox = None
     if generator is not None and num_vox > max_voxels:
@@ -154,7 +155,7 @@ def voxelize(
         remap[keep_vox] = torch.arange(keep_vox.shape[0], device=device)
         vox_of_point = remap[inverse]
         take &= vox_of_point >= 0
-        vox_keys = vox_keys[keep_vox]
+        vox_idx = vox_idx[keep_vox]
         num_vox = keep_vox.shape[0]
     seg = vox_of_point[take]  # (N'',) voxel of each averaged point
     feats = points[point_ids[take]]  # (N'', C)
@@ -166,8 +167,5 @@ def voxelize(
     num_points.index_add_(0, seg, torch.ones_like(seg))  # (V,)
     features = (sums / num_points.clamp(min=1).unsqueeze(1).to(sums.dtype)).to(points.dtype)
 
-    z = vox_keys // (ny * nx)
-    y = (vox_keys // nx) % ny
-    x = vox_keys % nx
-    coords = torch.stack([z, y, x], dim=1)  # (V, 3) z, y, x
+    coords = vox_idx.flip(1)  # (V, 3) z, y, x
     return VoxelizeResult(features=features, coords=coords, num_points=num_points)

@@ -75,6 +75,10 @@ def matched_share(pairs) -> float:
     return matched / max(total, 1)
 
 
+# the file and command checks do not depend on the variant: they run on one
+ANCHOR_ONLY = pytest.mark.parametrize("detector", ["anchor"], indirect=True)
+
+
 @pytest.fixture(scope="module", params=list(CONFIGS))
 def detector(request) -> Detector:
     cfg = load_config(CONFIGS[request.param], ["model.roi_head.score_threshold=0.0",
@@ -140,6 +144,7 @@ def pt2_file(program, detector, tmp_path_factory):
     return _save(program, detector, "torch-export", tmp_path_factory.mktemp("pt2") / "model.pt2")
 
 
+@ANCHOR_ONLY
 def test_pt2_runs_with_torch_only(pt2_file, references, tmp_path):
     path = pt2_file
     pts, ref = references[1]
@@ -200,6 +205,7 @@ def test_onnx_on_openvino_equals_eager(onnx_file, references):
     assert share >= RUNTIME_SHARE
 
 
+@ANCHOR_ONLY
 def test_detect_command_runs_an_exported_file(pt2_file, detector, references, tmp_path, capsys):
     from parta2.cli import main
     from parta2.export.runtime import read_metadata
