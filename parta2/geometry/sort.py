@@ -1,10 +1,10 @@
 """A stable argsort that every graph runtime computes exactly.
 
-``torch.sort(stable=True)`` has no ONNX form (ONNX's sort is ``TopK``, without a stable
-flag; OpenVINO's ``TopK`` does not keep ties in index order either), and the usual way
-round it, sorting ``key * N + index``, needs integers beyond 2**31: OpenVINO's CPU plugin
-computes int64 in int32 (openvinotoolkit/openvino #24072, #35823), so those keys wrap and
-the order is garbage. :func:`stable_argsort` therefore sorts least significant bit first,
+``torch.sort(stable=True)`` has no ONNX form: ONNX sorts with ``TopK``, whose spec orders
+ties by index, but OpenVINO's ``TopK`` does not (measured: 200 000 keys with ties), and
+torch's ``topk`` promises no tie order at all. The usual way round it, sorting
+``key * N + index``, needs integers beyond 2**31: OpenVINO's CPU plugin computes int64 in
+int32 (openvinotoolkit/openvino #24072, #35823), so those keys wrap and the order is garbage. :func:`stable_argsort` therefore sorts least significant bit first,
 one stable binary partition (a bitwise and, two cumulative sums, a scatter) per bit of the
 largest key: no product of keys, no integer division (OpenVINO divides integers above
 2**24 through float32).

@@ -61,7 +61,7 @@ def assert_same_detections(ref, boxes, scores, labels, where: str) -> None:
 # an NMS. Moving every point by 1 um (normal noise) leaves only 88 % (anchor) / 78 % (free)
 # of the eager model's own boxes in place, measured on these frames and weights. So ONNX
 # Runtime and OpenVINO are held to a share of exactly matching boxes no worse than that
-# (measured: 96 % / 100 % and 87 % / 92 %); a wrong op would match next to none. The .pt2
+# (measured: 96 % / 100 % and 94 % / 99.5 %); a wrong op would match next to none. The .pt2
 # and the graph module (torch's own kernels) match box for box, and on a trained checkpoint
 # every runtime does (benchmarks/bench_export.py --checkpoint, docs/export.md).
 RUNTIME_SHARE = 0.75

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import pytest
 import torch
 
@@ -50,3 +52,26 @@ def test_stable_descending_order_breaks_ties_by_index():
     assert torch.equal(stable_descending_order(scores),
                        torch.sort(scores, descending=True, stable=True).indices)
     assert stable_descending_order(torch.zeros(0)).tolist() == []
+
+
+@pytest.mark.skipif(not all(importlib.util.find_spec(m) for m in ("onnx", "onnxscript", "openvino")),
+                    reason="needs onnx, onnxscript and openvino (pip install -e '.[deploy]')")
+def test_stable_argsort_is_exact_on_openvino(tmp_path):
+    """Keys up to 2**31 - 1 with ties: OpenVINO computes int64 in int32 and divides above
+    2**24 through float32, so a `key * N + index` sort or a `% 2` radix came back wrong."""
+    import openvino as ov
+
+    from parta2.geometry.sort import stable_argsort
+
+    class Sort(torch.nn.Module):
+        def forward(self, keys):
+            return stable_argsort(keys)
+
+    gen = torch.Generator().manual_seed(0)
+    keys = torch.cat([torch.randint(0, 2**31 - 1, (3000,), generator=gen),
+                      torch.randint(2**24, 2**24 + 50, (3000,), generator=gen)])  # many ties
+    ep = torch.export.export(Sort(), (keys,), dynamic_shapes=({0: torch.export.Dim("n", min=2)},))
+    torch.onnx.export(ep, (keys,), str(tmp_path / "sort.onnx"), dynamo=True)
+    model = ov.Core().compile_model(str(tmp_path / "sort.onnx"), "CPU")
+    got = model([keys.numpy()])[model.outputs[0]]
+    assert torch.equal(torch.from_numpy(got).long(), torch.sort(keys, stable=True).indices)
