@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv or [])
     from parta2.engine.build import model_from_checkpoint
     from parta2.engine.precise_bn import calibrate_bn_in_eval
-    from parta2.export.compare import matched_boxes, same_detections
+    from parta2.export.compare import box_counts
     from parta2.export.exporter import export_detector
     from parta2.model.builder import build_model as build_parta2
 
@@ -145,9 +145,10 @@ def main(argv: list[str] | None = None) -> dict:
                         t0 = time.perf_counter()
                         out = run(pts)
                         times.append(1000 * (time.perf_counter() - t0))
-                        agree += same_detections(ref, *out)
-                        boxes += matched_boxes(ref, *out)
-                        total += max(len(ref.boxes), torch.as_tensor(out[1]).numel())
+                        matched, larger = box_counts(ref, *out)
+                        agree += matched == larger == len(ref.boxes)
+                        boxes += matched
+                        total += larger
                 ms = statistics.median(times)
                 result[f"ms_per_frame_{b}_t{n}"] = ms
                 result[f"agree_{b}"] = agree / len(refs)

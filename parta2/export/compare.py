@@ -12,7 +12,7 @@ import torch
 from parta2.geometry import iou_3d
 from parta2.structures import Detections
 
-__all__ = ["matched_boxes", "same_detections"]
+__all__ = ["box_counts", "matched_boxes", "same_detections"]
 
 
 def matched_boxes(ref: Detections, boxes, scores, labels, min_iou: float = 0.999,
@@ -35,5 +35,12 @@ def matched_boxes(ref: Detections, boxes, scores, labels, min_iou: float = 0.999
 
 def same_detections(ref: Detections, boxes, scores, labels, **kw) -> bool:
     """Every box matches (:func:`matched_boxes`) and the counts are equal."""
+    matched, larger = box_counts(ref, boxes, scores, labels, **kw)
+    return matched == larger == len(ref.boxes)
+
+
+def box_counts(ref: Detections, boxes, scores, labels, **kw) -> tuple[int, int]:
+    """(matched boxes (:func:`matched_boxes`), the larger of the two counts): the run equals
+    ``ref`` box for box when both are ``len(ref.boxes)``."""
     k = torch.as_tensor(scores).numel()
-    return k == len(ref.boxes) and matched_boxes(ref, boxes, scores, labels, **kw) == k
+    return matched_boxes(ref, boxes, scores, labels, **kw), max(k, len(ref.boxes))

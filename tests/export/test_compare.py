@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from parta2.export.compare import matched_boxes, same_detections
+from parta2.export.compare import box_counts, matched_boxes, same_detections
 from parta2.structures import Detections
 
 
@@ -49,3 +49,9 @@ def test_counts_and_empty_sets():
                        labels=torch.zeros(0, dtype=torch.long), names=d.names)
     assert same_detections(empty, torch.zeros(0, 7), torch.zeros(0), torch.zeros(0))
     assert matched_boxes(empty, d.boxes, d.scores, d.labels) == 0
+
+
+def test_box_counts_gives_matched_and_the_larger_count():
+    d = _dets()
+    assert box_counts(d, d.boxes[:3], d.scores[:3], d.labels[:3]) == (3, 4)
+    assert box_counts(d, d.boxes, d.scores, d.labels) == (4, 4)

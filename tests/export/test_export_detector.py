@@ -24,7 +24,7 @@ import torch
 from parta2.engine.config import load_config
 from parta2.engine.inference import Detector
 from parta2.engine.precise_bn import calibrate_bn_in_eval
-from parta2.export.compare import matched_boxes
+from parta2.export.compare import box_counts, matched_boxes
 from parta2.model.builder import build_model as build_parta2
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -53,7 +53,8 @@ def frames() -> list[np.ndarray]:
 def assert_same_detections(ref, boxes, scores, labels, where: str) -> None:
     """Box for box: the same count, 3D IoU >= 0.999 pairwise, scores within 1e-4, labels."""
     k, m = torch.as_tensor(scores).numel(), matched_boxes(ref, boxes, scores, labels)
-    assert k == len(ref.boxes) and m == k, f"{where}: {m} of {len(ref.boxes)} eager boxes matched, {k} given"
+    assert k == len(ref.boxes) and m == k, \
+        f"{where}: {m} of {len(ref.boxes)} eager boxes matched, {k} given"
 
 
 # Another runtime rounds differently (its GEMMs sum in another order), and a random-weight
@@ -70,9 +71,8 @@ RUNTIME_SHARE = 0.75
 def matched_share(pairs) -> float:
     """Over ``pairs`` of (eager Detections, (boxes, scores, labels)): the share of boxes that
     match one to one (3D IoU >= 0.999, |score| <= 1e-4, same label), of the larger count."""
-    matched = sum(matched_boxes(ref, *out) for ref, out in pairs)
-    total = sum(max(len(ref.boxes), len(out[1])) for ref, out in pairs)
-    return matched / max(total, 1)
+    counts = [box_counts(ref, *out) for ref, out in pairs]
+    return sum(m for m, _ in counts) / max(sum(n for _, n in counts), 1)
 
 
 # the file and command checks do not depend on the variant: they run on one

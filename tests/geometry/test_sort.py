@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from unittest import mock
 
-import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -30,9 +29,9 @@ def test_bound_limits_the_rounds_and_ties_keep_input_order():
     keys = torch.tensor([3, 1, 3, 0, 1, 3, 2, 0])
     want = torch.tensor([3, 7, 1, 4, 6, 0, 2, 5])
     assert torch.equal(_captured(S.stable_argsort, keys, 3), want)
-    with pytest.raises(AssertionError):  # two bits cannot order a key of 4
-        assert torch.equal(_captured(S.stable_argsort, torch.tensor([4, 1]), 3),
-                           torch.tensor([1, 0]))
+    # the bound sets the rounds: two bits cannot order a key of 4 (100b), three can
+    assert _captured(S.stable_argsort, torch.tensor([4, 1]), 3).tolist() == [0, 1]
+    assert _captured(S.stable_argsort, torch.tensor([4, 1]), 4).tolist() == [1, 0]
     assert _captured(S.stable_argsort, torch.zeros(0, dtype=torch.long)).numel() == 0
 
 
