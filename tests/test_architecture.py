@@ -6,7 +6,8 @@ Every ``import`` statement of ``parta2/`` counts, function-local ones included
 own layer's package and the layers below; siblings of one rank do not import
 each other):
 
-    0  version, errors, machine        leaves: the version string, error types, the CPU's name
+    0  version, errors, machine,       leaves: the version string, error types, the CPU's name,
+       capture                         whether a graph is being captured
     1  config, structures              config machinery; Frame/Batch/Detections dataclasses
     2  geometry                        box maths
     3  sparse, ops                     sparse conv engine; voxelize, RoI-aware pooling
@@ -14,8 +15,9 @@ each other):
     5  eval                            KITTI metric, recall
     6  viz                             pictures (draws what it is given)
     7  engine                          build, train, evaluate, inference, demo, ablate
-    8  cli                             the ``parta2`` command and its subcommands
-    9  parta2 (the package root)       the public facade (``Detector``), ``__main__``
+    8  export                          the whole detector as one graph; exported-file runtimes
+    9  cli                             the ``parta2`` command and its subcommands
+   10  parta2 (the package root)       the public facade (``Detector``), ``__main__``
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "parta2"
 
 RANKS = {
-    "version": 0, "errors": 0, "machine": 0,
+    "version": 0, "errors": 0, "machine": 0, "capture": 0,
     "config": 1, "structures": 1,
     "geometry": 2,
     "sparse": 3, "ops": 3,
@@ -37,8 +39,9 @@ RANKS = {
     "eval": 5,
     "viz": 6,
     "engine": 7,
-    "cli": 8,
-    "": 9, "__main__": 9,
+    "export": 8,
+    "cli": 9,
+    "": 10, "__main__": 10,
 }
 
 

@@ -15,7 +15,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from parta2.capture import capturing
 from parta2.geometry import nms_bev, nms_bev_multiclass
+from parta2.geometry.nms import nms_bev_graph
 from parta2.model.config import NMSConfig, ProposalConfig
 from parta2.structures import Proposals
 
@@ -35,10 +37,15 @@ def select_proposals(boxes: Tensor, scores: Tensor, labels: Tensor, cfg: NMSConf
     ok = torch.isfinite(scores) & torch.isfinite(boxes).all(dim=1) & (boxes[:, 3:6] > 0).all(dim=1)
     ok &= scores >= cfg.score_threshold
     idx = torch.nonzero(ok).squeeze(1)
+    if capturing():
+        return idx[nms_bev_graph(boxes[idx], scores[idx], float(cfg.iou_threshold), cfg.post_max,
+                                 labels[idx] if multiclass else None, pre_max=cfg.pre_max)]
     if idx.numel() == 0:
         return idx
     if idx.numel() > cfg.pre_max:
-        top = torch.topk(scores[idx], cfg.pre_max, sorted=True).indices
+        # stable: among equal scores (boxes of empty space) the lower index, as the graph's
+        # NMS (nms_bev_graph) picks; topk's tie order is unspecified
+        top = torch.sort(scores[idx], descending=True, stable=True).indices[: cfg.pre_max]
         idx = idx[top]
     thr = float(cfg.iou_threshold)  # resolved by ModelConfig
     b, s = boxes[idx], scores[idx]
@@ -80,11 +87,11 @@ class ProposalLayer(nn.Module):
         roi_labels = torch.zeros(batch_size, r, dtype=torch.int64, device=boxes.device)
         for b in range(batch_size):
             rows = torch.nonzero(batch_idx == b).squeeze(1)
-            if rows.numel() == 0:
+            if not capturing() and rows.numel() == 0:
                 continue
             keep = rows[select_proposals(boxes[rows], scores[rows], labels[rows], mode,
                                          self.cfg.multiclass_nms)]
-            k = keep.numel()
+            k = keep.shape[0]
             rois[b, :k] = boxes[keep]
             roi_scores[b, :k] = scores[keep]
             roi_labels[b, :k] = labels[keep]
