@@ -39,8 +39,8 @@ data:
   max_voxels_test: 40000
   fov_crop: true
   augment:
-    rotation: false
-    flip: false
+    rotation: true
+    flip: true
   sampler:
     sample_groups: {Car: 15}
 model:

@@ -59,6 +59,21 @@ def _need(module: str, name: str):
         raise NotBuiltError(f"{module}.{name} is not built yet") from exc
 
 
+def _floats(text: str | None, count: int, flag: str) -> tuple[float, ...] | None:
+    """``"a,b,c"`` as ``count`` floats (None stays None); a ConfigError naming ``flag``."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != count:
+        from parta2.errors import ConfigError
+
+        raise ConfigError(f"{flag} needs {count} comma-separated numbers, got {text!r}")
+    return values
+
+
 def _classes(text: str | None) -> list[str] | None:
     return None if text is None else [c.strip() for c in text.split(",") if c.strip()]
 
@@ -79,6 +94,7 @@ def cmd_synth(args) -> int:
         layout=args.format,
         point_dims=args.point_dims,
         intensity_max=args.intensity_max,
+        label_range=_floats(args.label_range, 4, "--label-range"),
     )
     print(f"wrote {args.frames} frames to {args.out}")
     return 0
@@ -227,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="custom: write .bin files of this many float32 per point")
     s.add_argument("--intensity-max", type=float, default=1.0,
                    help="custom: intensities written on a 0-N scale (e.g. 255)")
+    s.add_argument("--label-range", default=None, metavar="XMIN,YMIN,XMAX,YMAX",
+                   help="label only targets centred in this LiDAR BEV rectangle (m; e.g. a "
+                        "detector's point cloud range), the others as DontCare")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 

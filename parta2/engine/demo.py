@@ -1,7 +1,9 @@
 """``parta2 demo`` / ``make demo``: the whole loop on a small synthetic world.
 
-1. ``OUT/data``: a synthetic KITTI-layout dataset (``parta2.data.synthetic``)
-   and its GT-sampling database (``parta2.data.database``);
+1. ``OUT/data``: a synthetic KITTI-layout dataset (``parta2.data.synthetic``),
+   its targets labelled within the config's point cloud range (the others are
+   ``DontCare``: ``simulate.restrict_labels``), and its GT-sampling database
+   (``parta2.data.database``);
 2. ``OUT/run``: a small Part-A² (``configs/parta2_car_synth_demo.yaml``: the paper
    architecture, Car only, a CPU budget) trained on its train split;
 3. ``OUT/eval``: ``last.pt`` evaluated on val — KITTI result files,
@@ -114,8 +116,9 @@ def run_demo(out: Path, fast: bool = False) -> int:
     data = out / "data"
     cfg = load_config(_config_path(plan.config), plan.overrides)
     print(f"[1/4] synthesising {plan.frames} frames -> {data}")
+    pcr = cfg.data.point_cloud_range
     generate_dataset(data, frames=plan.frames, seed=plan.seed, val_fraction=plan.val_fraction,
-                     progress=True)
+                     progress=True, label_range=(pcr[0], pcr[1], pcr[3], pcr[4]))
     print(build_database(data, split="train", classes=cfg.class_names, progress=False))
     t_data = time.perf_counter() - t0
 

@@ -105,8 +105,40 @@ def test_cli_synth(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("kwargs", [{"frames": 0}, {"seed": -1}, {"beams": 0},
-                                    {"val_fraction": 1.5}])
+                                    {"val_fraction": 1.5}, {"label_range": (0, -20, 40)},
+                                    {"label_range": (40, -20, 0, 20)}])
 def test_bad_arguments(tmp_path, kwargs):
     args = {"frames": 1, "progress": False, **kwargs}
     with pytest.raises(ConfigError):
         generate_dataset(tmp_path, **args)
+
+
+def test_label_range_turns_targets_outside_into_dontcare():
+    full = simulate_frame(SEED, 1)
+    rect = (0.0, -10.0, 25.0, 10.0)
+    part = simulate_frame(SEED, 1, label_range=rect)
+    np.testing.assert_array_equal(part.points, full.points)  # only the labels change
+    c = full.boxes[:, :2]
+    inside = (c[:, 0] >= 0) & (c[:, 0] < 25) & (c[:, 1] >= -10) & (c[:, 1] < 10)
+    assert 0 < inside.sum() < len(inside), "the frame must have targets on both sides"
+    np.testing.assert_array_equal(part.boxes, full.boxes[inside])
+    np.testing.assert_array_equal(part.num_points, full.num_points[inside])
+    kept = [o for o, k in zip(full.labelled, inside) if k]
+    assert part.labelled == kept
+    gone = [o.bbox for o, k in zip(full.labelled, inside) if not k]
+    extra = part.objects[len(kept):]
+    assert [o.type for o in extra] == ["DontCare"] * (len(gone) + len(full.objects)
+                                                      - len(full.labelled))
+    np.testing.assert_array_equal([o.bbox for o in extra[:len(gone)]], gone)
+
+
+def test_cli_synth_label_range(tmp_path, capsys):
+    out = tmp_path / "ranged"
+    assert cli_main(["synth", "--out", str(out), "--frames", "1", "--seed", str(SEED),
+                     "--val-fraction", "0", "--quiet", "--label-range", "0,-10,25,10"]) == 0
+    labels = read_label(out / "training" / "label_2" / "000000.txt")
+    expect = simulate_frame(SEED, 0, label_range=(0, -10, 25, 10)).objects
+    assert [o.type for o in labels] == [o.type for o in expect]
+    assert cli_main(["synth", "--out", str(out), "--frames", "1", "--quiet",
+                     "--label-range", "0,1,2"]) == 1
+    assert "--label-range needs 4" in capsys.readouterr().err

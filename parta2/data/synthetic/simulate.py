@@ -9,7 +9,7 @@ of how many are generated, and the same arguments give the same bytes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -97,12 +97,46 @@ def simulate_scene(scene: Scene, seed: int | np.random.Generator = 0, beams: int
 
 
 def simulate_frame(seed: int = 0, index: int = 0, beams: int = 64,
-                   lidar: LidarConfig | None = None) -> SimFrame:
+                   lidar: LidarConfig | None = None,
+                   label_range: tuple[float, float, float, float] | None = None) -> SimFrame:
     """Frame ``index`` of the dataset with ``seed``: a random street scene, scanned
-    (redrawn if it has fewer than ``MIN_LABELS`` labelled objects)."""
+    (redrawn if it has fewer than ``MIN_LABELS`` labelled objects), its labels
+    restricted to ``label_range`` when given (:func:`restrict_labels`; the scene and its
+    points do not depend on it)."""
     rng = frame_rng(seed, index)
     for _ in range(MAX_SCENE_TRIES):
         frame = simulate_scene(random_scene(rng), rng, beams=beams, lidar=lidar)
         if len(frame.labelled) >= MIN_LABELS:
             break
-    return frame
+    return frame if label_range is None else restrict_labels(frame, label_range)
+
+
+def restrict_labels(frame: SimFrame, label_range: tuple[float, float, float, float]) -> SimFrame:
+    """``frame`` with only the targets whose box centre lies in the BEV rectangle
+    ``label_range`` = (x_min, y_min, x_max, y_max) (LiDAR frame, m; min inclusive, max
+    exclusive) labelled; the others become ``DontCare`` regions (their 2D box kept).
+
+    This is how a dataset is made for a detector of a smaller range than the labels'
+    70 m: KITTI's labels end about where its detectors' range (70.4 m) ends, and a target
+    whose centre lies outside a detector's range cannot be detected (no anchor or point
+    there), so scoring it would measure the range, not the detector. The KITTI metric
+    ignores detections inside ``DontCare`` regions, so one at the range border costs nothing.
+
+    Raises:
+        ValueError: a rectangle with x_min >= x_max or y_min >= y_max.
+    """
+    x0, y0, x1, y1 = (float(v) for v in label_range)
+    if not (x0 < x1 and y0 < y1):
+        raise ValueError(f"label_range must be (x_min, y_min, x_max, y_max) with min < max, "
+                         f"got {tuple(label_range)}")
+    m = frame.boxes.shape[0]
+    c = frame.boxes[:, :2]
+    keep = (c[:, 0] >= x0) & (c[:, 0] < x1) & (c[:, 1] >= y0) & (c[:, 1] < y1)
+    targets, rest = frame.objects[:m], frame.objects[m:]
+    dropped = [KittiObject(type="DontCare", truncated=-1.0, occluded=-1, bbox=o.bbox)
+               for o, k in zip(targets, keep, strict=True) if not k]
+    objects = [o for o, k in zip(targets, keep, strict=True) if k] + dropped + rest
+    return replace(frame, objects=objects, boxes=frame.boxes[keep],
+                   num_points=frame.num_points[keep],
+                   occluded_fraction=frame.occluded_fraction[keep],
+                   scene_index=frame.scene_index[keep])

@@ -152,7 +152,8 @@ def write_custom_frame(root: Path, frame_id: str, frame: SimFrame,
 def generate_dataset(out: Path, frames: int, seed: int = 0, val_fraction: float = 0.5,
                      beams: int = 64, images: bool = False, progress: bool = True,
                      layout: str = "kitti", point_dims: int | None = None,
-                     intensity_max: float = 1.0) -> dict:
+                     intensity_max: float = 1.0,
+                     label_range: tuple[float, float, float, float] | None = None) -> dict:
     """Simulate ``frames`` frames and write them as a KITTI dataset under ``out`` (or in the
     camera-free layout, ``layout="custom"``: module doc).
 
@@ -160,11 +161,16 @@ def generate_dataset(out: Path, frames: int, seed: int = 0, val_fraction: float 
         point_dims, intensity_max: ``custom`` only: write ``.bin`` files of that many
             float32 per point with the intensities scaled to 0-``intensity_max``
             (default: ``.npy``, intensities 0-1).
+        label_range: (x_min, y_min, x_max, y_max) LiDAR BEV rectangle: only targets
+            centred in it are labelled, the others become ``DontCare``
+            (``simulate.restrict_labels``; e.g. a detector's point cloud range). None:
+            every target in view up to 70 m. The points do not depend on it.
     Returns a summary: frame count, total points, labelled objects per class.
 
     Raises:
         ConfigError: frames < 1, seed < 0, beams < 1, val_fraction outside [0, 1], an
-            unknown layout, images or point_dims with the wrong layout.
+            unknown layout, images or point_dims with the wrong layout, a label_range
+            that is not 4 numbers with min < max.
     """
     if layout not in ("kitti", "custom"):
         raise ConfigError(f"synth: --format must be kitti or custom, got {layout!r}")
@@ -186,13 +192,19 @@ def generate_dataset(out: Path, frames: int, seed: int = 0, val_fraction: float 
         raise ConfigError(f"synth: --beams must be >= 1, got {beams}")
     if not 0.0 <= val_fraction <= 1.0:
         raise ConfigError(f"synth: --val-fraction must be in [0, 1], got {val_fraction}")
+    if label_range is not None:
+        label_range = tuple(float(v) for v in label_range)
+        if len(label_range) != 4 or not (label_range[0] < label_range[2]
+                                         and label_range[1] < label_range[3]):
+            raise ConfigError("synth: --label-range must be XMIN,YMIN,XMAX,YMAX with "
+                              f"min < max, got {label_range}")
     from tqdm import tqdm
 
     root = Path(out)
     train, val = split_ids(frames, val_fraction, seed)
     summary = {"frames": frames, "points": 0, "objects": {}}
     for index in tqdm(range(frames), desc="synth", unit="frame", disable=not progress):
-        frame = simulate_frame(seed, index, beams=beams)
+        frame = simulate_frame(seed, index, beams=beams, label_range=label_range)
         if layout == "custom":
             summary["points"] += write_custom_frame(root, f"{index:06d}", frame, point_dims,
                                                     intensity_max)
