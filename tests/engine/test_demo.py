@@ -30,6 +30,22 @@ def test_fast_demo_end_to_end(tmp_path, capsys, monkeypatch):
     assert "Car/AP_R40/3d/moderate" in metrics["flat"]
     assert len(list((out / "eval" / "data").glob("*.txt"))) == metrics["num_frames"] == 2
     assert list((out / "pictures").glob("*_bev.png"))
+    # the dataset labels only targets the demo's detector can see (its point cloud range)
+    from parta2.data.kitti import read_calib, read_label
+    from parta2.data.kitti.frame import objects_to_lidar_boxes
+    from parta2.engine.config import load_config
+    from parta2.engine.demo import FAST, _config_path
+
+    pcr = load_config(_config_path(FAST.config)).data.point_cloud_range
+    seen = 0
+    for label in (out / "data" / "training" / "label_2").glob("*.txt"):
+        objects = [o for o in read_label(label) if o.type != "DontCare"]
+        calib = read_calib(label.parent.parent / "calib" / label.name)
+        centres = objects_to_lidar_boxes(objects, calib)[:, :2] if objects else []
+        for x, y in centres:
+            assert pcr[0] <= x < pcr[3] + 1e-3 and pcr[1] - 1e-3 <= y < pcr[4] + 1e-3, (label, x, y)
+            seen += 1
+    assert seen > 0
 
 
 def test_demo_refuses_a_foreign_folder(tmp_path):
