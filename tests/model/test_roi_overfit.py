@@ -10,6 +10,8 @@ and 10^3 RoI pooling (paper Table 3's range; the 14^3 default took Part-A²-free
 iterations and 234 s here, 10^3 70 iterations and 161 s on an AMD EPYC Zen 2). It is trained end to end with Adam until, in eval mode,
 
 * every visible car (>= 50 points in its box) has a ``Car`` detection with 3D IoU >= 0.7,
+* stage I alone finds them: the stage-I proposals (test settings: NMS, at most 100)
+  recall every visible car at 3D IoU >= 0.5,
 * and stage II improves the boxes: over the stage-I candidate boxes that are
   foreground for a car (3D IoU >= 0.55; the best-scored 256), the mean IoU of the
   stage-II refined boxes is higher than that of the candidates themselves — or, once
@@ -117,15 +119,19 @@ def test_detector_overfits_one_frame(variant):
             det = model(eval_batch)[0]
             boxes = det.boxes[det.labels == 1]
             best = iou_3d(cars, boxes).max(dim=1).values if len(boxes) else torch.zeros(len(cars))
+            props = det.proposals
+            recall = (float((iou_3d(cars, props).max(dim=1).values >= 0.5).float().mean())
+                      if len(props) else 0.0)
             before, after, n = refinement_gain(model, eval_batch, cars)
         history.append((it, round(float(losses.total.detach()), 2), best.numpy().round(2).tolist(),
-                        round(before, 3), round(after, 3), n))
+                        recall, round(before, 3), round(after, 3), n))
         refines = after > before or (before >= TIGHT and after >= before - TIGHT_SLACK)
-        ok = bool((best >= 0.7).all()) and n > 0 and refines
+        ok = bool((best >= 0.7).all()) and recall == 1.0 and n > 0 and refines
         if ok:
             break
     print(f"{variant}: {history}")  # shown with -s / on failure
-    assert ok, f"(iter, loss, car IoUs, candidates' mean IoU, refined, count): {history}"
+    assert ok, (f"(iter, loss, car IoUs, stage-I recall at 0.5, candidates' mean IoU, refined, "
+                f"count): {history}")
 
 
 def jittered(cars: torch.Tensor, per_car: int, seed: int) -> torch.Tensor:
