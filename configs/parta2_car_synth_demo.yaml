@@ -8,23 +8,26 @@
 #   - two jittered copies of every GT box as extra stage-II training RoIs (so stage II learns
 #     from the first step, before stage I proposes well; roi_head.jittered_gt_rois);
 #   - lr 0.003 with a 20-step warm-up, cosine to 0 over the run;
-#   - no global rotation and no flip augmentation (scaling stays): the simulated cars drive
-#     along the road in right-hand traffic. With the rotation, a few hundred steps taught no
-#     heading at all (every proposal came out at one heading); with the flip (y -> -y) the
-#     lane no longer tells a car's direction: front and rear, and with them the part
-#     locations x/y, must then come from the car's shape, which 720 steps did not learn;
+#   - its dataset labels only the cars centred in its point cloud range (40 x 40 m; the
+#     farther ones are DontCare: `parta2 demo` passes the range to the synthesis);
+#   - the paper's augmentation: global rotation +-pi/4, flip, scaling. The synthetic world
+#     puts roads and parked cars at any angle, so rotation and flip no longer teach wrong
+#     headings: without the flip the demo gave 31.9 against 45.3 with it (one run each,
+#     docs/synthetic-data.md). (On the earlier world, where every car drove along one road,
+#     the demo had both off: rotation + flip gave 4.8, neither 52.7.)
 #   - AdamW (weight decay 0.01 decoupled from the gradient, as OpenPCDet's adam_onecycle)
 #     instead of Adam with the same decay as an L2 term (rescaled by Adam per weight): with
 #     the L2 term stage II left its proposals worse than it found them in 720 steps.
 #   - each RoI pooled in a box 1.6 m longer, 0.8 m wider and 0.8 m taller than itself
 #     (roi_head.pool_extra_width; the paper pools in the RoI itself): stage II then sees the
 #     ground under the car and the points of a car sticking out of its proposal.
-#   Measured, Car 3D AP R40 mod. on the demo's val split (one run each unless stated):
-#   rotation + flip + Adam 4.8; flip + Adam 25.9 (`make demo`) and 32.4; flip + AdamW 30.8;
-#   neither + Adam 40.3; neither + AdamW 52.7 (`make demo`), 48.3 and 55.4 (seeds 0, 1);
+#   Measured on the earlier world, Car 3D AP R40 mod. on the demo's val split (one run each
+#   unless stated; labels to 70 m): rotation + flip + Adam 4.8; flip + Adam 25.9 and 32.4;
+#   flip + AdamW 30.8; neither + Adam 40.3; neither + AdamW 52.7, 48.3 and 55.4 (seeds 0, 1);
 #   + pooling box enlarged by [0.8, 0.4, 0.4] 59.1 / 64.6, [1.2, 0.6, 0.6] 62.0 (seed 0),
-#   [1.6, 0.8, 0.8] (this config) 65.2 (`make demo`), 67.2 / 64.3, [2.4, 1.2, 1.2] 66.0 (seed 0);
-#   docs/engine.md, "What limits the demo's AP".
+#   [1.6, 0.8, 0.8] 65.2 (`make demo`), 67.2 / 64.3, [2.4, 1.2, 1.2] 66.0 (seed 0);
+#   docs/engine.md, "What limits the demo's AP". On the varied world this config gave 45.3
+#   (one run; docs/synthetic-data.md, "What a trained detector learnt").
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
 #   features, docs/model-stage-two.md, but the whole demo with it gave 22.9 vs 25.9 with the
 #   old recipe: within the run-to-run spread, so the paper's head stays here.)

@@ -184,9 +184,7 @@ ROWS = [
     Row("batch size, epochs", "sec:imp_v2, training / inference", (6, 50),
         lambda c: (c.train.batch_size, c.train.epochs), demo="batch 1, 3 epochs: CPU budget"),
     Row("augmentation (flip, rotation, scaling, GT sampling)", "sec:imp_v2, training / inference",
-        (True, PI4, (0.95, 1.05), True), _augment,
-        demo="no flip, no rotation: the simulated cars drive along one road in right-hand "
-             "traffic; with them 720 steps learnt no heading (docs/engine.md)"),
+        (True, PI4, (0.95, 1.05), True), _augment),
 ]
 
 
