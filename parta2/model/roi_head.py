@@ -384,12 +384,17 @@ class RoIHead(nn.Module):
                            self.class_names, batch.frame_ids)
 
 
+# m. No object is smaller; a box with a size below it (an untrained model's) would be
+# written to a result file (6 decimals) as size 0, which no reader accepts.
+MIN_BOX_SIZE = 1e-3
+
+
 @torch.no_grad()
 def postprocess(boxes: Tensor, scores: Tensor, labels: Tensor, batch_idx: Tensor, batch_size: int,
                 cfg: RoIHeadConfig, class_names: list[str], frame_ids: list[str] | None = None
                 ) -> list[Detections]:
-    """Final detections per frame: finite, score >= threshold, NMS (per class unless
-    ``cfg.multiclass_nms`` is off), top-k.
+    """Final detections per frame: finite, every size >= ``MIN_BOX_SIZE``, score >=
+    threshold, NMS (per class unless ``cfg.multiclass_nms`` is off), top-k.
 
     Args:
         boxes: (R, 7) refined LiDAR boxes; scores: (R,); labels: (R,) int64 1..K;
@@ -397,7 +402,8 @@ def postprocess(boxes: Tensor, scores: Tensor, labels: Tensor, batch_idx: Tensor
     Returns:
         B :class:`Detections`, each by descending score.
     """
-    ok = torch.isfinite(scores) & torch.isfinite(boxes).all(dim=1) & (boxes[:, 3:6] > 0).all(dim=1)
+    ok = torch.isfinite(scores) & torch.isfinite(boxes).all(dim=1)
+    ok &= (boxes[:, 3:6] >= MIN_BOX_SIZE).all(dim=1)
     ok &= scores >= cfg.score_threshold
     dets = []
     for b in range(batch_size):

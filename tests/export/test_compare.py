@@ -55,3 +55,18 @@ def test_box_counts_gives_matched_and_the_larger_count():
     d = _dets()
     assert box_counts(d, d.boxes[:3], d.scores[:3], d.labels[:3]) == (3, 4)
     assert box_counts(d, d.boxes, d.scores, d.labels) == (4, 4)
+
+
+def test_a_degenerate_box_matches_within_the_absolute_tolerance():
+    # a random-weight model's box, 0.18 m x 296 m: two runtimes' float32 rounding put its short
+    # side 2e-4 m apart, an IoU of 0.9988 (under 0.999) but equal to 1e-3 m
+    box = torch.tensor([[5.5861, -2.8047, -1.1769, 0.1834, 296.2156, 20.9476, -1.1661]])
+    d = Detections(boxes=box, scores=torch.tensor([0.48]), labels=torch.tensor([2]),
+                   names=["Car", "Pedestrian", "Cyclist"])
+    other = box.clone()
+    other[0, 3] += 2e-4
+    other[0, 6] += 2 * torch.pi - 1e-5  # the same heading, one turn on
+    assert matched_boxes(d, other, d.scores, d.labels) == 1
+    assert matched_boxes(d, other, d.scores, d.labels, box_tol=1e-4) == 0  # IoU alone: no
+    other[0, 0] += 0.01  # 1 cm off along x: beyond the tolerance, and the IoU is lower still
+    assert matched_boxes(d, other, d.scores, d.labels) == 0

@@ -4,7 +4,8 @@ One small random-weight model per variant (the demo's Part-A2-anchor and the sma
 Part-A2-free, scores thresholded at 0 so that every stage has work) is exported once; its
 detections on simulated frames of varied
 size (a near-empty one and a full 64-beam sweep included) must match the eager model's:
-same count, 3D IoU >= 0.999 pairwise, scores within 1e-4, same labels. ONNX Runtime and
+same count, 3D IoU >= 0.999 pairwise (or every box parameter within 1 mm + 1e-5 relative:
+``parta2.export.compare``), scores within 1e-4, same labels. ONNX Runtime and
 OpenVINO tests skip when those optional runtimes are absent (``pip install -e ".[deploy]"``).
 """
 
@@ -51,7 +52,8 @@ def frames() -> list[np.ndarray]:
 
 
 def assert_same_detections(ref, boxes, scores, labels, where: str) -> None:
-    """Box for box: the same count, 3D IoU >= 0.999 pairwise, scores within 1e-4, labels."""
+    """Box for box: the same count, 3D IoU >= 0.999 (or parameters within 1 mm + 1e-5
+    relative) pairwise, scores within 1e-4, labels."""
     k, m = torch.as_tensor(scores).numel(), matched_boxes(ref, boxes, scores, labels)
     assert k == len(ref.boxes) and m == k, \
         f"{where}: {m} of {len(ref.boxes)} eager boxes matched, {k} given"

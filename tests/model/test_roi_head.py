@@ -269,6 +269,15 @@ def test_postprocess_threshold_class_aware_nms_and_cap():
     assert [len(d) for d in capped] == [1, 1]
 
 
+def test_postprocess_drops_boxes_smaller_than_a_millimetre():
+    """An untrained model's 0.1 um-wide box would be written to a result file as width 0."""
+    boxes = torch.tensor([[0.0, 0, 0, 4, 2, 1.5, 0], [10.0, 0, 0, 4, 1e-7, 1.5, 0],
+                          [20.0, 0, 0, 4, 1e-3, 1.5, 0], [30.0, 0, 0, 4, 2, -1.0, 0]])
+    dets = postprocess(boxes, torch.tensor([0.9, 0.8, 0.7, 0.6]), torch.ones(4, dtype=torch.long),
+                       torch.zeros(4, dtype=torch.long), 1, RoIHeadConfig(), CLASSES)
+    assert dets[0].boxes[:, 0].tolist() == [0.0, 20.0]
+
+
 @pytest.mark.parametrize("variant", ["anchor", "free"])
 def test_the_papers_aggregation_is_g_then_concat(variant):
     """``aggregation: paper`` (§3.4): one SubM conv G lifts the 4 part channels to C, the pooled
