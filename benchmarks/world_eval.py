@@ -1,4 +1,4 @@
-"""What a checkpoint learnt about headings and sizes on a synthetic split (issue #25).
+"""What a checkpoint learnt about headings and sizes on a synthetic split.
 
 Runs ``parta2 evaluate`` (``engine.evaluate.evaluate_checkpoint``) of CHECKPOINT on
 ``--split`` (default val) of the KITTI-layout dataset DATA unless ``--det`` names a

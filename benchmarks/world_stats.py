@@ -1,4 +1,4 @@
-"""Statistics of the simulated world (issue #25), as plots and a table.
+"""Statistics of the simulated world, as plots and a table.
 
 From N frames of ``parta2.data.synthetic.simulate_frame`` (seed S): points per labelled
 object against its range, the intensity histogram (all points, car points, ground),

@@ -1,4 +1,4 @@
-"""Heading and size figures of detections against KITTI labels (issue #25).
+"""Heading and size figures of detections against KITTI labels.
 
 What a detector trained on the simulated world learnt about orientation and size,
 beyond AP: detections of one class are matched one-to-one to the labels of that
