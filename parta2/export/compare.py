@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from parta2.geometry import iou_3d
+from parta2.geometry import iou_3d, limit_period
 from parta2.structures import Detections
 
 __all__ = ["box_counts", "matched_boxes", "same_detections"]
@@ -33,8 +33,8 @@ def matched_boxes(ref: Detections, boxes, scores, labels, min_iou: float = 0.999
     iou = iou_3d(ref_boxes, boxes)  # (K_ref, K)
     used: set[int] = set()
     for i, j in enumerate(iou.argmax(1).tolist()):
-        diff = (ref_boxes[i] - boxes[j]).abs()
-        diff[6] = torch.remainder(diff[6] + torch.pi, 2 * torch.pi) - torch.pi
+        diff = ref_boxes[i] - boxes[j]
+        diff[6] = limit_period(diff[6])
         bound = box_tol + box_rtol * torch.maximum(ref_boxes[i].abs(), boxes[j].abs())
         bound[6] = box_tol
         close = float(iou[i, j]) >= min_iou or bool((diff.abs() <= bound).all())
