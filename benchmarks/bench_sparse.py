@@ -1,6 +1,7 @@
 """Benchmark: the Part-A2 sparse UNet (DESIGN.md section 4) on a KITTI-like scan.
 
     .venv/bin/python benchmarks/bench_sparse.py [--runs 5] [--threads 2] [--no-spconv]
+        [--bf16 auto|yes|no]
 
 Input: a simulated 64-beam scan (ground plane with range-dependent density, two
 building walls, 22 car / pedestrian / cyclist boxes) cropped to the front 90 deg,
@@ -22,6 +23,12 @@ parta2.sparse with ``--threads`` threads and spconv's CPU build with 1 thread
 under ``no_grad``; forward + backward in train mode with loss
 ``sum(point_features * r) + sum(bev_features * r')``. Medians of ``--runs`` runs
 after one warm-up. ``main()`` returns the figures as a dict.
+
+``--bf16`` (default ``auto``: where the CPU has native bf16 dot products,
+``parta2.machine.has_native_bf16``) adds parta2.sparse with bfloat16 GEMMs
+(``gemm_precision="bfloat16"``: bf16 operands, float32 sums) at ``--threads`` and 1
+thread, and its point features' relative error ``|y_bf16 - y_fp32| / |y_fp32|`` (norms,
+same weights, computed in the same child).
 """
 
 from __future__ import annotations
@@ -41,7 +48,7 @@ from functools import partial
 import torch
 from torch import nn
 
-from parta2.machine import apply_openmp_policy
+from parta2.machine import apply_openmp_policy, has_native_bf16
 
 # (z, y, x) voxels: z [-3, 1] m at 0.1 m (+1 as OpenPCDet), y [-40, 40], x [0, 70.4] at 0.05 m
 GRID = (41, 1600, 1408)
@@ -220,10 +227,11 @@ def _median_ms(fn, runs: int) -> tuple[float, list[float]]:
 
 
 def run_config(backend: str, threads: int, runs: int, backward: bool = True) -> dict:
-    """Time one backend in this process; returns figures (ms, MB)."""
+    """Time one backend (``"torch"``, ``"torch_bf16"``, ``"spconv"``) in this process;
+    returns figures (ms, MB)."""
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    lib = _lib(backend)
+    lib = _lib("spconv" if backend == "spconv" else "torch")
     feats, idx = voxelize(simulate_scan())
     net = build_unet(_lib("torch"))
     if backend == "spconv":  # same weights: both use the (Cout, kz, ky, kx, Cin) layout
@@ -231,6 +239,16 @@ def run_config(backend: str, threads: int, runs: int, backward: bool = True) -> 
         net = build_unet(lib)
         net.load_state_dict(state)
     result = {"backend": backend, "threads": threads, "voxels": int(idx.shape[0])}
+    if backend == "torch_bf16":
+        from parta2.sparse import set_gemm_precision
+
+        net.eval()
+        with torch.no_grad():
+            ref = net(lib.tensor(feats, idx))[0].features
+            set_gemm_precision(net, "bfloat16")
+            low = net(lib.tensor(feats, idx))[0].features
+        result["rel_error_vs_fp32"] = float((low - ref).norm() / ref.norm())
+        del ref, low
 
     def forward():
         with torch.no_grad():
@@ -310,7 +328,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-spconv", action="store_true")
-    p.add_argument("--child", choices=["torch", "spconv"], help=argparse.SUPPRESS)
+    p.add_argument("--bf16", choices=["auto", "yes", "no"], default="auto",
+                   help="also time bfloat16 GEMMs (auto: where the CPU has native bf16)")
+    p.add_argument("--child", choices=["torch", "torch_bf16", "spconv"], help=argparse.SUPPRESS)
     args = p.parse_args([] if argv is None else argv)
     if args.child:
         print(json.dumps(run_config(args.child, args.threads, args.runs)))
@@ -318,6 +338,10 @@ def main(argv: list[str] | None = None) -> dict:
     configs = [("torch", args.threads)]
     if args.threads != 1:
         configs.append(("torch", 1))
+    if args.bf16 == "yes" or (args.bf16 == "auto" and has_native_bf16()):
+        configs.append(("torch_bf16", args.threads))
+        if args.threads != 1:
+            configs.append(("torch_bf16", 1))
     if not args.no_spconv and _spconv_installed():
         configs.append(("spconv", 1))
     load = os.getloadavg()
@@ -330,20 +354,24 @@ def main(argv: list[str] | None = None) -> dict:
     if "voxels" in first:
         print(f"voxels {first['voxels']}, sites per encoder level {first['sites_per_level']}, "
               f"BEV sites {first['bev_sites']}")
-    print(f"{'backend':<16}{'threads':>8}{'forward ms':>12}{'fwd+bwd ms':>12}{'peak RSS MB':>13}")
+    print(f"{'backend':<20}{'threads':>8}{'forward ms':>12}{'fwd+bwd ms':>12}{'peak RSS MB':>13}")
     figures: dict = {"voxels": first.get("voxels"), "load_avg_before": round(load[0], 2),
                      "load_avg_after": round(load_after[0], 2),
                      "OpenMP": _omp_setting()}
     for r in runs:
-        name = "parta2.sparse" if r["backend"] == "torch" else "spconv (CPU)"
-        tag = f"{'parta2' if r['backend'] == 'torch' else 'spconv'} {r['threads']}T"
+        name = {"torch": "parta2.sparse", "torch_bf16": "parta2.sparse bf16",
+                "spconv": "spconv (CPU)"}[r["backend"]]
+        tag = {"torch": "parta2", "torch_bf16": "parta2 bf16", "spconv": "spconv"}[r["backend"]]
+        tag = f"{tag} {r['threads']}T"
         if "error" in r:
-            print(f"{name:<16}{r['threads']:>8}  error: {r['error']}")
+            print(f"{name:<20}{r['threads']:>8}  error: {r['error']}")
             figures[f"{tag} error"] = r["error"]
             continue
         fb = f"{r['fwd_bwd_ms']:.0f}" if r.get("fwd_bwd_ms") is not None else "failed"
-        print(f"{name:<16}{r['threads']:>8}{r['forward_ms']:>12.0f}{fb:>12}"
+        print(f"{name:<20}{r['threads']:>8}{r['forward_ms']:>12.0f}{fb:>12}"
               f"{r['peak_rss_mb']:>13.0f}")
+        if "rel_error_vs_fp32" in r:
+            figures[f"{tag} rel error vs fp32"] = float(f"{r['rel_error_vs_fp32']:.2e}")
         figures[f"{tag} forward ms"] = round(r["forward_ms"], 1)
         figures[f"{tag} fwd+bwd ms"] = (round(r["fwd_bwd_ms"], 1)
                                         if r.get("fwd_bwd_ms") is not None else "failed")
@@ -351,6 +379,9 @@ def main(argv: list[str] | None = None) -> dict:
         if r.get("fwd_bwd_error"):
             print(f"    backward: {r['fwd_bwd_error']}")
             figures[f"{tag} backward error"] = r["fwd_bwd_error"]
+    errs = [r["rel_error_vs_fp32"] for r in runs if "rel_error_vs_fp32" in r]
+    if errs:
+        print(f"bf16 GEMMs: point features |y_bf16 - y_fp32| / |y_fp32| = {max(errs):.1e}")
     sums = {r["backend"]: r.get("point_feature_checksum") for r in runs if "error" not in r}
     if "torch" in sums and "spconv" in sums:
         rel = abs(sums["torch"] - sums["spconv"]) / max(abs(sums["spconv"]), 1e-12)

@@ -20,6 +20,7 @@ from parta2.model.point_head import PointHead
 from parta2.model.proposal_head import ProposalHead
 from parta2.model.proposal_layer import ProposalLayer
 from parta2.model.roi_head import build_roi_head
+from parta2.sparse import set_gemm_precision
 
 __all__ = ["build_model", "build_proposal_head", "class_sizes"]
 
@@ -61,5 +62,7 @@ def build_model(cfg: ModelConfig, class_names: list[str]) -> PartA2:
     backbone = SparseUNet(cfg.backbone, _norm(cfg))
     point_head = PointHead(backbone.out_channels, len(class_names), cfg.point_head,
                            cfg.use_part_supervision)
-    return PartA2(cfg, class_names, backbone, point_head,
-                  build_proposal_head(cfg, class_names, backbone), roi_head)
+    model = PartA2(cfg, class_names, backbone, point_head,
+                   build_proposal_head(cfg, class_names, backbone), roi_head)
+    set_gemm_precision(model, cfg.sparse_gemm)
+    return model

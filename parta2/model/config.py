@@ -487,6 +487,13 @@ class ModelConfig:
         use_part_supervision: the part-location branch and loss of stage I.
         bn_eps / bn_momentum: BatchNorm of the 3D and 2D backbones (OpenPCDet
             1e-3 / 0.01; short runs may want a larger momentum, e.g. 0.1).
+        sparse_gemm: GEMM precision of every sparse convolution (the 3D UNet and stage II;
+            torch engine): ``"float32"``; ``"bfloat16"`` (bf16 operands, float32 sums:
+            ``parta2.sparse.functional``); ``"auto"``: bfloat16 on a CPU with native bf16
+            dot products (AVX512-BF16 / AMX), float32 elsewhere and on CUDA, decided where
+            the model runs. On an AMD Zen 5 (AVX512-BF16) the UNet forward took 248 vs
+            382 ms (2 threads), relative error of its point features 4.7e-3
+            (benchmarks/RESULTS.md).
         backbone / rpn / point_head / anchor_head / free_head / proposal /
             roi_head: the sub-module settings (``rpn`` and ``anchor_head``
             are used by the anchor variant only, ``free_head`` by the free
@@ -499,6 +506,7 @@ class ModelConfig:
     use_part_supervision: bool = True
     bn_eps: float = 1e-3
     bn_momentum: float = 0.01
+    sparse_gemm: Literal["float32", "bfloat16", "auto"] = "float32"
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     rpn: RPNConfig = field(default_factory=RPNConfig)
     point_head: PointHeadConfig = field(default_factory=PointHeadConfig)
@@ -511,6 +519,9 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.variant not in _VARIANT_DEFAULTS:
             raise ValueError(f"variant must be 'anchor' or 'free', got {self.variant!r}")
+        if self.sparse_gemm not in ("float32", "bfloat16", "auto"):
+            raise ValueError("sparse_gemm must be 'float32', 'bfloat16' or 'auto', got "
+                             f"{self.sparse_gemm!r}")
         d = _VARIANT_DEFAULTS[self.variant]
         if self.backbone.decoder_channels is None:
             self.backbone.decoder_channels = d["decoder_channels"]

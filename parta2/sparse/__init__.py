@@ -11,9 +11,12 @@
 * Backends (:mod:`parta2.sparse.backend`): ``"torch"`` (default; CPU and CUDA,
   deterministic on CPU) and ``"spconv"`` (CUDA tensors, when spconv is installed):
   :func:`set_backend`, :func:`use_backend`, or a module's ``backend`` attribute.
+* GEMM precision of the torch engine: a module's ``gemm_precision`` (``"float32"``, the
+  default; ``"bfloat16"``; ``"auto"``: bf16 on CPUs with native bf16 dot products),
+  :func:`set_gemm_precision` for every convolution of a model.
 """
 
-from .backend import get_backend, set_backend, spconv_available, use_backend
+from .backend import get_backend, set_backend, set_gemm_precision, spconv_available, use_backend
 from .convert import convert_spconv_state_dict
 from .modules import (
     SparseConv3d,
@@ -38,4 +41,5 @@ __all__ = [
     "get_backend",
     "use_backend",
     "spconv_available",
+    "set_gemm_precision",
 ]

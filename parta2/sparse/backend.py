@@ -22,7 +22,8 @@ from collections.abc import Iterator
 
 import torch
 
-__all__ = ["BACKENDS", "set_backend", "get_backend", "use_backend", "spconv_available"]
+__all__ = ["BACKENDS", "GEMM_PRECISIONS", "set_backend", "get_backend", "use_backend",
+           "spconv_available", "set_gemm_precision"]
 
 BACKENDS = ("torch", "spconv", "gather")
 _state = {"backend": "torch"}
@@ -73,3 +74,41 @@ def resolve(module_backend: str | None, features: torch.Tensor) -> str:
     if name == "spconv" and (features.is_cuda or allow_spconv_cpu) and spconv_available():
         return "spconv"
     return "gather" if name == "gather" else "torch"
+
+
+#: GEMM precisions of the torch engine's convolutions (``parta2.sparse.functional``):
+#: ``"float32"``; ``"bfloat16"`` (bf16 operands, float32 sums); ``"auto"``: bfloat16 for
+#: features on a CPU with native bf16 dot products (:func:`parta2.machine.has_native_bf16`,
+#: read once), float32 otherwise (CUDA included).
+GEMM_PRECISIONS = ("float32", "bfloat16", "auto")
+
+
+@functools.cache
+def _native_bf16() -> bool:
+    from parta2.machine import has_native_bf16
+
+    return has_native_bf16()
+
+
+def gemm_dtype(precision: str, features: torch.Tensor) -> torch.dtype | None:
+    """The ``gemm_dtype`` of :func:`parta2.sparse.functional.sparse_conv` for a module's
+    ``gemm_precision`` and its input features (``None``: the compute dtype)."""
+    if precision == "float32":
+        return None
+    if precision == "bfloat16":
+        return torch.bfloat16
+    if precision == "auto":
+        return torch.bfloat16 if features.device.type == "cpu" and _native_bf16() else None
+    raise ValueError(f"unknown gemm precision {precision!r}; choose one of {GEMM_PRECISIONS}")
+
+
+def set_gemm_precision(module: torch.nn.Module, precision: str) -> int:
+    """Set ``gemm_precision`` on every sparse convolution in ``module``; returns how many."""
+    if precision not in GEMM_PRECISIONS:
+        raise ValueError(f"unknown gemm precision {precision!r}; choose one of {GEMM_PRECISIONS}")
+    n = 0
+    for m in module.modules():
+        if hasattr(m, "gemm_precision"):
+            m.gemm_precision = precision
+            n += 1
+    return n

@@ -25,6 +25,15 @@ So outputs and gradients are bitwise identical for any ``torch.set_num_threads``
 (tested for 1 vs 2 threads). On CUDA no such guarantee is made.
 
 float16/bfloat16 features are computed in float32 and rounded once at the end.
+
+GEMM precision (``gemm_dtype``): by default the GEMM operands are the compute dtype.
+With ``gemm_dtype=torch.bfloat16`` the features, weights and output gradients enter the
+GEMMs as bfloat16 (rounded once per convolution) and every GEMM result is widened to
+float32 before anything adds it up: the scatter-adds, the reduction splits and the
+weight-gradient chunk sums stay float32 -- mixed precision as ``torch.autocast`` does it,
+but with float32 accumulation across kernel offsets. On CPUs with native bf16 dot
+products (AVX512-BF16, AMX) a bf16 GEMM of these shapes is 4-7x faster than float32
+(benchmarks/RESULTS.md); elsewhere oneDNN emulates it, slower than float32.
 """
 
 from __future__ import annotations
@@ -48,8 +57,45 @@ def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
 
 
+def _pow2_pieces(n: int) -> list[tuple[int, int]]:
+    """``(start, size)`` pieces of ``range(n)`` with power-of-two sizes (the binary digits of
+    ``n``, largest first)."""
+    pieces, start = [], 0
+    for bit in reversed(range(n.bit_length())):
+        if n >> bit & 1:
+            pieces.append((start, 1 << bit))
+            start += 1 << bit
+    return pieces
+
+
+def _widened_bmm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
+    """``out (B, R, C) = a (B, R, K) @ b (B, K, C)`` for ``a``, ``b`` of a lower precision than
+    ``out`` (bf16 GEMMs): reductions of at most MAX_REDUCTION per call, each result widened to
+    ``out.dtype`` before it is summed.
+
+    Low-precision GEMMs run oneDNN kernels compiled per shape (~25 ms each on first use,
+    then cached), so the batch -- or with B = 1 the rows -- goes in power-of-two pieces: the
+    sizes of new frames then reuse a few dozen shapes instead of compiling one per call."""
+    red = a.shape[2]
+    by_rows = a.shape[0] == 1
+    for p0, n in _pow2_pieces(a.shape[1] if by_rows else a.shape[0]):
+        if by_rows:
+            ap, bp, op = a[:, p0:p0 + n], b, out[:, p0:p0 + n]
+        else:
+            ap, bp, op = a[p0:p0 + n], b[p0:p0 + n], out[p0:p0 + n]
+        for s in range(0, red, MAX_REDUCTION):
+            part = torch.bmm(ap[:, :, s:s + MAX_REDUCTION], bp[:, s:s + MAX_REDUCTION])
+            op.copy_(part) if s == 0 else op.add_(part)
+    if red == 0:
+        out.zero_()
+
+
 def _mm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
-    """``out = a @ b`` with reductions of at most MAX_REDUCTION per GEMM call."""
+    """``out = a @ b`` with reductions of at most MAX_REDUCTION per GEMM call; ``a``, ``b``
+    may be of a lower precision than ``out`` (:func:`_widened_bmm`)."""
+    if a.dtype != out.dtype:
+        _widened_bmm(a[None], b[None], out[None])
+        return
     red = a.shape[1]
     if red <= MAX_REDUCTION:
         torch.mm(a, b, out=out)
@@ -59,8 +105,13 @@ def _mm(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> None:
         out.addmm_(a[:, s:s + MAX_REDUCTION], b[s:s + MAX_REDUCTION])
 
 
-def _bmm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``a @ b`` (batched) with reductions of at most MAX_REDUCTION per GEMM call."""
+def _bmm(a: torch.Tensor, b: torch.Tensor, acc: torch.dtype | None = None) -> torch.Tensor:
+    """``a @ b`` (batched) with reductions of at most MAX_REDUCTION per GEMM call, in ``acc``
+    (default ``a.dtype``; a wider one: :func:`_widened_bmm`)."""
+    if acc is not None and acc != a.dtype:
+        out = torch.empty(a.shape[0], a.shape[1], b.shape[2], dtype=acc, device=a.device)
+        _widened_bmm(a, b, out)
+        return out
     red = a.shape[2]
     if red <= MAX_REDUCTION:
         return torch.bmm(a, b)
@@ -70,24 +121,31 @@ def _bmm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def _chunked_tn(a: torch.Tensor, b: torch.Tensor, chunk: int) -> torch.Tensor:
-    """(nc, P, Q) partial sums of ``a^T b`` over consecutive ``chunk``-row blocks.
+def _chunked_tn(a: torch.Tensor, b: torch.Tensor, chunk: int,
+                acc: torch.dtype | None = None) -> torch.Tensor:
+    """(nc, P, Q) partial sums of ``a^T b`` over consecutive ``chunk``-row blocks, in ``acc``
+    (default ``a.dtype``).
 
     ``a`` (nc * chunk, P), ``b`` (nc * chunk, Q)."""
     nc = a.shape[0] // chunk
-    return torch.bmm(a.view(nc, chunk, -1).transpose(1, 2), b.view(nc, chunk, -1))
+    return _bmm(a.view(nc, chunk, -1).transpose(1, 2), b.view(nc, chunk, -1), acc)
 
 
-def tn_mm_det(a: torch.Tensor, b: torch.Tensor, chunk: int = 256) -> torch.Tensor:
+def tn_mm_det(a: torch.Tensor, b: torch.Tensor, chunk: int = 256,
+              acc: torch.dtype | None = None) -> torch.Tensor:
     """``a^T b`` (P, Q) for ``a`` (R, P), ``b`` (R, Q), bitwise independent of thread count:
-    partial products over consecutive ``chunk``-row blocks, summed in block order."""
+    partial products over consecutive ``chunk``-row blocks, summed in block order (in
+    ``acc``, default ``a.dtype``)."""
     rows, p, q = a.shape[0], a.shape[1], b.shape[1]
     full = rows // chunk * chunk
     parts = []
     if full:
-        parts.append(_chunked_tn(a[:full], b[:full], chunk).view(-1, p * q))  # (nc, P*Q)
-    if rows > full or not full:
-        parts.append((a[full:].t() @ b[full:]).view(1, p * q))  # remainder < chunk rows
+        parts.append(_chunked_tn(a[:full], b[:full], chunk, acc).view(-1, p * q))  # (nc, P*Q)
+    if rows > full or not full:  # remainder < chunk rows (in ``acc``: few rows, any count)
+        rest_a, rest_b = a[full:], b[full:]
+        if acc is not None:
+            rest_a, rest_b = rest_a.to(acc), rest_b.to(acc)
+        parts.append((rest_a.t() @ rest_b).view(1, p * q))
     part = torch.cat(parts) if len(parts) > 1 else parts[0]
     order = torch.zeros(part.shape[0], dtype=torch.int64, device=a.device)
     return part.new_zeros(1, p * q).index_add_(0, order, part).view(p, q)
@@ -107,22 +165,25 @@ def _group_rows(rb: Rulebook, channels: int) -> int:
 
 class _SparseConvFunction(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, features, weight, bias, rulebook: Rulebook):
+    def forward(ctx, features, weight, bias, rulebook: Rulebook, gemm_dtype):
         # The engine picks its own compute dtype (_compute_dtype: float32 for half inputs);
         # under autocast its GEMMs would be lowered to half while the accumulators stay float32.
         with torch.autocast(features.device.type, enabled=False):
-            return _SparseConvFunction._forward(ctx, features, weight, bias, rulebook)
+            return _SparseConvFunction._forward(ctx, features, weight, bias, rulebook,
+                                                gemm_dtype)
 
     @staticmethod
-    def _forward(ctx, features, weight, bias, rulebook: Rulebook):
+    def _forward(ctx, features, weight, bias, rulebook: Rulebook, gemm_dtype):
         rb = rulebook
         dtype = _compute_dtype(features.dtype)
+        gdt = dtype if gemm_dtype is None else gemm_dtype
         x = features.to(dtype).contiguous()
-        w = _weight_slices(weight, dtype)  # (K, Cin, Cout)
+        xq = x.to(gdt)  # the GEMM operand (x itself unless bf16 GEMMs)
+        w = _weight_slices(weight, gdt)  # (K, Cin, Cout)
         cin, cout = w.shape[1], w.shape[2]
         if rb.identity_offset is not None and x.shape[0]:
             out = x.new_empty(rb.num_out, cout)
-            _mm(x, w[rb.identity_offset], out)
+            _mm(xq, w[rb.identity_offset], out)
         else:
             out = x.new_zeros(rb.num_out, cout)
         if bias is not None:
@@ -134,11 +195,12 @@ class _SparseConvFunction(torch.autograd.Function):
             ch = rb.chunk
             for (start, stop, _), s_out in zip(rb.groups(max_rows), scatter):
                 nc = (stop - start) // ch
-                xg = x.index_select(0, rows_in[start:stop])
+                xg = xq.index_select(0, rows_in[start:stop])
                 wc = w.index_select(0, rb.chunk_offsets[start // ch:stop // ch])  # (nc,Cin,Cout)
-                yg = _bmm(xg.view(nc, ch, cin), wc).view(stop - start, cout)
+                yg = _bmm(xg.view(nc, ch, cin), wc, dtype).view(stop - start, cout)
                 out.addmm_(s_out, yg)  # out[out_rows] += yg, padding pairs left out
         ctx.rulebook = rb
+        ctx.gemm_dtype = gemm_dtype
         ctx.has_bias = bias is not None
         ctx.save_for_backward(features, weight)
         return out.to(features.dtype)
@@ -155,22 +217,24 @@ class _SparseConvFunction(torch.autograd.Function):
         rb: Rulebook = ctx.rulebook
         need_x, need_w, need_b = ctx.needs_input_grad[:3]
         dtype = _compute_dtype(features.dtype)
-        x = features.to(dtype).contiguous()
-        w = _weight_slices(weight, dtype)  # (K, Cin, Cout)
+        gdt = dtype if ctx.gemm_dtype is None else ctx.gemm_dtype
+        x = features.to(dtype).contiguous().to(gdt)  # GEMM operands from here on
+        w = _weight_slices(weight, gdt)  # (K, Cin, Cout)
         wt = w.transpose(1, 2).contiguous()  # (K, Cout, Cin)
-        g = grad_out.to(dtype).contiguous()  # (M, Cout)
+        g32 = grad_out.to(dtype).contiguous()  # (M, Cout)
+        g = g32.to(gdt)
         k_vol, cin, cout = w.shape
         dx = dw = None
         if need_x:
             if rb.identity_offset is not None and x.shape[0]:
-                dx = x.new_empty(rb.num_in, cin)
+                dx = g32.new_empty(rb.num_in, cin)
                 _mm(g, wt[rb.identity_offset], dx)
             else:
-                dx = x.new_zeros(rb.num_in, cin)
+                dx = g32.new_zeros(rb.num_in, cin)
         if need_w:
-            dw = x.new_zeros(k_vol, cin * cout)
+            dw = g32.new_zeros(k_vol, cin * cout)
             if rb.identity_offset is not None and x.shape[0]:
-                dw[rb.identity_offset] += tn_mm_det(x, g, rb.chunk).view(-1)
+                dw[rb.identity_offset] += tn_mm_det(x, g, rb.chunk, dtype).view(-1)
         if rb.num_pairs and (need_x or need_w):
             max_rows = _group_rows(rb, max(cin, cout))
             pads = rb.padding_positions(max_rows) if need_w else None
@@ -190,12 +254,12 @@ class _SparseConvFunction(torch.autograd.Function):
                     offs = (k_vol - 1) - offs
                 gg = g.index_select(0, rows_g[start:stop])  # (rows, Cout)
                 if need_x:
-                    dxg = _bmm(gg.view(c1 - c0, ch, cout), wt.index_select(0, offs))
+                    dxg = _bmm(gg.view(c1 - c0, ch, cout), wt.index_select(0, offs), dtype)
                     dx.addmm_(scatter[i], dxg.view(stop - start, cin))  # dx[rows] += dxg
                 if need_w:
                     gg.index_fill_(0, pads[i], 0)  # padding pairs add nothing
                     xg = x.index_select(0, rows_x[start:stop])
-                    part = _chunked_tn(xg, gg, ch)  # (nc, Cin, Cout)
+                    part = _chunked_tn(xg, gg, ch, dtype)  # (nc, Cin, Cout)
                     dw.index_add_(0, offs, part.view(c1 - c0, -1))
         grad_x = dx.to(features.dtype) if need_x else None
         grad_w = None
@@ -204,22 +268,28 @@ class _SparseConvFunction(torch.autograd.Function):
             grad_w = grad_w.to(weight.dtype)
         grad_b = None
         if need_b and ctx.has_bias:
-            ones = g.new_ones(g.shape[0], 1)
-            grad_b = tn_mm_det(ones, g, rb.chunk).view(-1).to(weight.dtype)
-        return grad_x, grad_w, grad_b, None
+            ones = g32.new_ones(g32.shape[0], 1)
+            grad_b = tn_mm_det(ones, g32, rb.chunk).view(-1).to(weight.dtype)
+        return grad_x, grad_w, grad_b, None, None
 
 
 def sparse_conv(features: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
-                rulebook: Rulebook) -> torch.Tensor:
+                rulebook: Rulebook, gemm_dtype: torch.dtype | None = None) -> torch.Tensor:
     """Sparse convolution of (N, Cin) features with a (Cout, kz, ky, kx, Cin) weight.
 
-    Returns (M, Cout) output features (rows as the rulebook's output sites)."""
+    ``gemm_dtype``: ``None`` (GEMMs in the compute dtype) or ``torch.bfloat16`` (bf16 GEMM
+    operands, float32 sums; module docstring). Returns (M, Cout) output features (rows as
+    the rulebook's output sites), in the dtype of ``features``."""
+    if gemm_dtype is not None and gemm_dtype != torch.bfloat16:
+        raise ValueError(f"gemm_dtype must be None or torch.bfloat16, got {gemm_dtype}")
     if features.shape[0] != rulebook.num_in:
         raise ValueError(f"{features.shape[0]} feature rows, rulebook expects {rulebook.num_in}")
     if weight.shape[-1] != features.shape[1]:
         raise ValueError(f"weight expects {weight.shape[-1]} input channels, "
                          f"features have {features.shape[1]}")
-    return _SparseConvFunction.apply(features, weight, bias, rulebook)
+    if gemm_dtype is not None and _compute_dtype(features.dtype) != torch.float32:
+        gemm_dtype = None  # float64 stays float64
+    return _SparseConvFunction.apply(features, weight, bias, rulebook, gemm_dtype)
 
 
 class _SparseMaxPoolFunction(torch.autograd.Function):

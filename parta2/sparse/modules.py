@@ -109,6 +109,9 @@ class _SparseConvBase(SparseModule):
         self.dilation = (1, 1, 1)
         self.indice_key = indice_key
         self.backend: str | None = None  # None: the global backend (parta2.sparse.set_backend)
+        #: GEMM precision of the torch engine: "float32", "bfloat16" or "auto" (bf16 on a
+        #: CPU with native bf16 dot products, else float32); parta2.sparse.set_gemm_precision
+        self.gemm_precision: str = "float32"
         self.weight = nn.Parameter(torch.empty(self.out_channels, *self.kernel_size,
                                                self.in_channels))
         if bias:
@@ -146,6 +149,9 @@ class _SparseConvBase(SparseModule):
         if engine == "gather":
             return self._gather_forward(x)
         return self._torch_forward(x)
+
+    def _gemm_dtype(self, x: SparseTensor) -> torch.dtype | None:
+        return _backend.gemm_dtype(self.gemm_precision, x.features)
 
     def _torch_forward(self, x: SparseTensor) -> SparseTensor:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -186,7 +192,7 @@ class SubMConv3d(_SparseConvBase):
 
     def _torch_forward(self, x: SparseTensor) -> SparseTensor:
         rb = self._rulebook(x)
-        return x.replace_feature(sparse_conv(x.features, self.weight, self.bias, rb))
+        return x.replace_feature(sparse_conv(x.features, self.weight, self.bias, rb, self._gemm_dtype(x)))
 
     def _gather_forward(self, x: SparseTensor) -> SparseTensor:
         key = None if self.indice_key is None else ("gather", self.indice_key)
@@ -242,7 +248,7 @@ class SparseConv3d(_SparseConvBase):
 
     def _torch_forward(self, x: SparseTensor) -> SparseTensor:
         entry = _strided_entry(self, x)
-        feats = sparse_conv(x.features, self.weight, self.bias, entry.rulebook)
+        feats = sparse_conv(x.features, self.weight, self.bias, entry.rulebook, self._gemm_dtype(x))
         return SparseTensor(feats, entry.out_indices, entry.out_spatial_shape, x.batch_size,
                             x.indice_dict)
 
@@ -278,7 +284,7 @@ class SparseInverseConv3d(_SparseConvBase):
                                                                           entry.out_indices):
             raise ValueError(f"SparseInverseConv3d(indice_key={key!r}): the input sites are not "
                              "the output sites of the paired SparseConv3d")
-        feats = sparse_conv(x.features, self.weight, self.bias, entry.inverse)
+        feats = sparse_conv(x.features, self.weight, self.bias, entry.inverse, self._gemm_dtype(x))
         out = SparseTensor(feats, entry.in_indices, entry.in_spatial_shape, x.batch_size,
                            x.indice_dict)
         out._site_tables = entry.in_site_tables
