@@ -111,6 +111,16 @@ def simulate_frame(seed: int = 0, index: int = 0, beams: int = 64,
     return frame if label_range is None else restrict_labels(frame, label_range)
 
 
+def check_label_range(label_range) -> tuple[float, float, float, float]:
+    """``label_range`` as 4 floats (x_min, y_min, x_max, y_max); ValueError unless it has 4
+    values with x_min < x_max and y_min < y_max."""
+    values = tuple(float(v) for v in label_range)
+    if len(values) != 4 or not (values[0] < values[2] and values[1] < values[3]):
+        raise ValueError(f"label_range must be (x_min, y_min, x_max, y_max) with min < max, "
+                         f"got {tuple(label_range)}")
+    return values  # type: ignore[return-value]
+
+
 def restrict_labels(frame: SimFrame, label_range: tuple[float, float, float, float]) -> SimFrame:
     """``frame`` with only the targets whose box centre lies in the BEV rectangle
     ``label_range`` = (x_min, y_min, x_max, y_max) (LiDAR frame, m; min inclusive, max
@@ -125,10 +135,7 @@ def restrict_labels(frame: SimFrame, label_range: tuple[float, float, float, flo
     Raises:
         ValueError: a rectangle with x_min >= x_max or y_min >= y_max.
     """
-    x0, y0, x1, y1 = (float(v) for v in label_range)
-    if not (x0 < x1 and y0 < y1):
-        raise ValueError(f"label_range must be (x_min, y_min, x_max, y_max) with min < max, "
-                         f"got {tuple(label_range)}")
+    x0, y0, x1, y1 = check_label_range(label_range)
     m = frame.boxes.shape[0]
     c = frame.boxes[:, :2]
     keep = (c[:, 0] >= x0) & (c[:, 0] < x1) & (c[:, 1] >= y0) & (c[:, 1] < y1)

@@ -39,7 +39,7 @@ import numpy as np
 from parta2.data.kitti import write_calib, write_label, write_split, write_velodyne
 from parta2.errors import ConfigError
 
-from .simulate import SimFrame, simulate_frame
+from .simulate import SimFrame, check_label_range, simulate_frame
 
 _SPLIT_STREAM = 0x5B17
 IMAGE_MIN_DEPTH = 0.5  # m; points nearer the camera are not drawn
@@ -193,11 +193,11 @@ def generate_dataset(out: Path, frames: int, seed: int = 0, val_fraction: float 
     if not 0.0 <= val_fraction <= 1.0:
         raise ConfigError(f"synth: --val-fraction must be in [0, 1], got {val_fraction}")
     if label_range is not None:
-        label_range = tuple(float(v) for v in label_range)
-        if len(label_range) != 4 or not (label_range[0] < label_range[2]
-                                         and label_range[1] < label_range[3]):
+        try:
+            label_range = check_label_range(label_range)
+        except ValueError:
             raise ConfigError("synth: --label-range must be XMIN,YMIN,XMAX,YMAX with "
-                              f"min < max, got {label_range}")
+                              f"min < max, got {tuple(label_range)}") from None
     from tqdm import tqdm
 
     root = Path(out)
