@@ -31,6 +31,7 @@ and the CSR scatter take int32 indices).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import warnings
 from collections.abc import Sequence
@@ -47,6 +48,27 @@ __all__ = ["Rulebook", "triple", "subm_rulebook", "conv_rulebook"]
 # bitwise the same for any thread count. Small rulebooks use smaller chunks (less padding).
 MAX_CHUNK = 256
 MIN_CHUNK = 16
+
+#: Intra-op threads while a rulebook (and its scatter matrices) is built on the CPU; ``None``:
+#: torch's setting. Building is many small index ops (sorts, searches, ``nonzero``, cumsums),
+#: for which waking a second thread costs more than it saves: the subm + strided rulebooks of
+#: an 18k-site scan took 13.0 ms on 1 thread and 18.9 ms on 2, their scatter matrices 0.6 vs
+#: 1.6 ms (AMD EPYC Zen 5, OpenMP passive, medians of 7; benchmarks/RESULTS.md).
+BUILD_THREADS: int | None = 1
+
+
+@contextlib.contextmanager
+def _build_threads(device: torch.device):
+    """``BUILD_THREADS`` intra-op threads inside the block (CPU tensors only)."""
+    n = torch.get_num_threads()
+    if BUILD_THREADS is None or device.type != "cpu" or n <= BUILD_THREADS:
+        yield
+        return
+    torch.set_num_threads(BUILD_THREADS)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def triple(value: int | Sequence[int], name: str) -> tuple[int, int, int]:
@@ -162,6 +184,13 @@ class Rulebook:
             return cached
         rows = self.out_rows if side == "out" else self.in_rows
         n_target = self.num_out if side == "out" else self.num_in
+        with _build_threads(rows.device):
+            mats = self._build_scatter(rows, n_target, max_rows, dtype)
+        self._scatter[key] = mats
+        return mats
+
+    def _build_scatter(self, rows: torch.Tensor, n_target: int, max_rows: int,
+                       dtype: torch.dtype) -> list:
         mats = []
         for start, stop, _ in self.groups(max_rows):
             r = rows[start:stop].masked_fill(self.pad[start:stop], n_target)
@@ -175,7 +204,6 @@ class Rulebook:
                 mats.append(torch.sparse_csr_tensor(
                     crow, order[:nnz].int(), torch.ones(nnz, dtype=dtype, device=r.device),
                     size=(n_target, stop - start)))
-        self._scatter[key] = mats
         return mats
 
     def neighbour_table(self) -> torch.Tensor:
@@ -284,6 +312,11 @@ def _site_keys(x: SparseTensor, pad: tuple[int, int, int]):
 
 def subm_rulebook(x: SparseTensor, kernel_size: tuple[int, int, int]) -> Rulebook:
     """Rulebook of a submanifold convolution on the sites of ``x`` (outputs = inputs)."""
+    with _build_threads(x.indices.device):
+        return _subm_rulebook(x, kernel_size)
+
+
+def _subm_rulebook(x: SparseTensor, kernel_size: tuple[int, int, int]) -> Rulebook:
     kz, ky, kx = kernel_size
     n = x.indices.shape[0]
     k_vol = kz * ky * kx
@@ -387,6 +420,11 @@ def conv_output_shape(spatial_shape, kernel_size, stride, padding) -> tuple[int,
 def conv_rulebook(x: SparseTensor, kernel_size, stride, padding):
     """Rulebook, output indices (M, 4) (sorted by (b, z, y, x), dtype of ``x.indices``) and
     output spatial shape of a strided sparse convolution or pooling on ``x``."""
+    with _build_threads(x.indices.device):
+        return _conv_rulebook(x, kernel_size, stride, padding)
+
+
+def _conv_rulebook(x: SparseTensor, kernel_size, stride, padding):
     out_shape = conv_output_shape(x.spatial_shape, kernel_size, stride, padding)
     n = x.indices.shape[0]
     k_vol = kernel_size[0] * kernel_size[1] * kernel_size[2]
