@@ -203,7 +203,7 @@ def cmd_export(args) -> int:
 
 def cmd_demo(args) -> int:
     demo_main = _need("parta2.engine.demo", "run_demo")
-    return demo_main(Path(args.out), fast=args.fast)
+    return demo_main(Path(args.out), fast=args.fast, epochs=args.epochs)
 
 
 # --------------------------------------------------------------------------- parser
@@ -382,6 +382,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demo", help="synthesise data, train a small model, evaluate, draw")
     s.add_argument("--out", default="demo_out")
     s.add_argument("--fast", action="store_true", help="a much smaller run (smoke test)")
+    s.add_argument("--epochs", type=int, default=None,
+                   help="training epochs over the 240 frames (default the demo config's 3: "
+                        "720 steps; 6 gave 60.9 vs 30.8/42.3 AP in twice the time)")
     s.set_defaults(func=cmd_demo)
     for s in sub.choices.values():  # also after the command: parta2 detect ... --debug
         s.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,

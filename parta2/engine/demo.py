@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from parta2.data.database import build_database
@@ -107,9 +107,17 @@ def _pictures(out: Path, checkpoint: Path, data: Path, plan: DemoPlan) -> list[P
     return [out / f"{i}_bev.png" for i in ids]
 
 
-def run_demo(out: Path, fast: bool = False) -> int:
-    """Synthesise, train, evaluate and draw (see the module doc); returns 0."""
+def run_demo(out: Path, fast: bool = False, epochs: int | None = None) -> int:
+    """Synthesise, train, evaluate and draw (see the module doc); returns 0.
+
+    ``epochs``: training epochs instead of the plan's (the cosine schedule follows the new
+    length). The demo's AP grows with its steps: 1440 instead of 720 gave Car 3D AP 60.9
+    against 30.8 / 42.3 (two seeds) on an AMD Zen 5 (docs/synthetic-data.md)."""
     plan = FAST if fast else FULL
+    if epochs is not None:
+        if epochs < 1:
+            raise Parta2Error(f"demo: --epochs must be >= 1, got {epochs}")
+        plan = replace(plan, overrides=[*plan.overrides, f"train.epochs={epochs}"])
     out = Path(out)
     t0 = time.perf_counter()
     _prepare_out(out)

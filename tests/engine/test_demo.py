@@ -48,6 +48,18 @@ def test_fast_demo_end_to_end(tmp_path, capsys, monkeypatch):
     assert seen > 0
 
 
+def test_demo_epochs_override(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(engine_build, "_build_model", lambda cfg: ToyModel())
+    out = tmp_path / "demo"
+    assert run_demo(out, fast=True, epochs=2) == 0
+    assert "4 training steps" in capsys.readouterr().out  # 2 training frames x 2 epochs
+    from parta2.engine.config import load_config
+
+    assert load_config(out / "run" / "config.yaml").train.epochs == 2
+    with pytest.raises(Parta2Error, match="--epochs must be >= 1"):
+        run_demo(tmp_path / "other", fast=True, epochs=0)
+
+
 def test_demo_refuses_a_foreign_folder(tmp_path):
     (tmp_path / "precious.txt").write_text("keep me")
     with pytest.raises(Parta2Error, match="not a previous demo"):
