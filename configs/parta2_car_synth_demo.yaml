@@ -27,8 +27,8 @@
 #   + pooling box enlarged by [0.8, 0.4, 0.4] 59.1 / 64.6, [1.2, 0.6, 0.6] 62.0 (seed 0),
 #   [1.6, 0.8, 0.8] 65.2 (`make demo`), 67.2 / 64.3, [2.4, 1.2, 1.2] 66.0 (seed 0);
 #   docs/engine.md, "What limits the demo's AP". On the varied world this config gave 45.3
-#   (AMD Zen 2), 30.8 and 42.3 (AMD Zen 5, seeds 0 and 1), and 60.9 with train.epochs=6
-#   (`parta2 demo --epochs 6`, twice the time; docs/synthetic-data.md).
+#   (AMD Zen 2), 30.8 and 42.3 (AMD Zen 5, seeds 0 and 1), and 60.9 / 66.7 with
+#   train.epochs=6 (`parta2 demo --epochs 6`, twice the time; docs/synthetic-data.md).
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
 #   features, docs/model-stage-two.md, but the whole demo with it gave 22.9 vs 25.9 with the
 #   old recipe: within the run-to-run spread, so the paper's head stays here.)

@@ -384,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fast", action="store_true", help="a much smaller run (smoke test)")
     s.add_argument("--epochs", type=int, default=None,
                    help="training epochs over the 240 frames (default the demo config's 3: "
-                        "720 steps; 6 gave 60.9 vs 30.8/42.3 AP in twice the time)")
+                        "720 steps; 6 gave 60.9/66.7 vs 30.8/42.3 AP in twice the time)")
     s.set_defaults(func=cmd_demo)
     for s in sub.choices.values():  # also after the command: parta2 detect ... --debug
         s.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
