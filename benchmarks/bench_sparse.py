@@ -313,6 +313,11 @@ def _child(backend: str, threads: int, runs: int) -> dict:
     return json.loads(lines[-1])
 
 
+#: backend -> (table name, figure-key prefix)
+_LABELS = {"torch": ("parta2.sparse", "parta2"), "torch_bf16": ("parta2.sparse bf16", "parta2 bf16"),
+           "spconv": ("spconv (CPU)", "spconv")}
+
+
 def _spconv_installed() -> bool:
     try:
         import spconv.pytorch  # noqa: F401
@@ -359,9 +364,7 @@ def main(argv: list[str] | None = None) -> dict:
                      "load_avg_after": round(load_after[0], 2),
                      "OpenMP": _omp_setting()}
     for r in runs:
-        name = {"torch": "parta2.sparse", "torch_bf16": "parta2.sparse bf16",
-                "spconv": "spconv (CPU)"}[r["backend"]]
-        tag = {"torch": "parta2", "torch_bf16": "parta2 bf16", "spconv": "spconv"}[r["backend"]]
+        name, tag = _LABELS[r["backend"]]
         tag = f"{tag} {r['threads']}T"
         if "error" in r:
             print(f"{name:<20}{r['threads']:>8}  error: {r['error']}")

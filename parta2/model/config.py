@@ -491,9 +491,9 @@ class ModelConfig:
             torch engine): ``"float32"``; ``"bfloat16"`` (bf16 operands, float32 sums:
             ``parta2.sparse.functional``); ``"auto"``: bfloat16 on a CPU with native bf16
             dot products (AVX512-BF16 / AMX), float32 elsewhere and on CUDA, decided where
-            the model runs. On an AMD Zen 5 (AVX512-BF16) the UNet forward took 248 vs
-            382 ms (2 threads), relative error of its point features 4.7e-3
-            (benchmarks/RESULTS.md).
+            the model runs. On an AMD Zen 5 (AVX512-BF16) the UNet forward was 1.56x
+            faster on 1 thread and about even on 2, relative error of its point features
+            4.7e-3 (benchmarks/RESULTS.md).
         backbone / rpn / point_head / anchor_head / free_head / proposal /
             roi_head: the sub-module settings (``rpn`` and ``anchor_head``
             are used by the anchor variant only, ``free_head`` by the free

@@ -192,7 +192,8 @@ class SubMConv3d(_SparseConvBase):
 
     def _torch_forward(self, x: SparseTensor) -> SparseTensor:
         rb = self._rulebook(x)
-        return x.replace_feature(sparse_conv(x.features, self.weight, self.bias, rb, self._gemm_dtype(x)))
+        feats = sparse_conv(x.features, self.weight, self.bias, rb, self._gemm_dtype(x))
+        return x.replace_feature(feats)
 
     def _gather_forward(self, x: SparseTensor) -> SparseTensor:
         key = None if self.indice_key is None else ("gather", self.indice_key)
@@ -248,7 +249,8 @@ class SparseConv3d(_SparseConvBase):
 
     def _torch_forward(self, x: SparseTensor) -> SparseTensor:
         entry = _strided_entry(self, x)
-        feats = sparse_conv(x.features, self.weight, self.bias, entry.rulebook, self._gemm_dtype(x))
+        feats = sparse_conv(x.features, self.weight, self.bias, entry.rulebook,
+                            self._gemm_dtype(x))
         return SparseTensor(feats, entry.out_indices, entry.out_spatial_shape, x.batch_size,
                             x.indice_dict)
 
@@ -284,7 +286,8 @@ class SparseInverseConv3d(_SparseConvBase):
                                                                           entry.out_indices):
             raise ValueError(f"SparseInverseConv3d(indice_key={key!r}): the input sites are not "
                              "the output sites of the paired SparseConv3d")
-        feats = sparse_conv(x.features, self.weight, self.bias, entry.inverse, self._gemm_dtype(x))
+        feats = sparse_conv(x.features, self.weight, self.bias, entry.inverse,
+                            self._gemm_dtype(x))
         out = SparseTensor(feats, entry.in_indices, entry.in_spatial_shape, x.batch_size,
                            x.indice_dict)
         out._site_tables = entry.in_site_tables
