@@ -209,6 +209,13 @@ def cmd_demo(args) -> int:
 # --------------------------------------------------------------------------- parser
 
 
+def _sparse_gemm_flag(s) -> None:
+    s.add_argument("--sparse-gemm", choices=["float32", "bfloat16", "auto"], default=None,
+                   help="GEMM precision of the sparse convolutions (default: the checkpoint "
+                        "config's model.sparse_gemm); auto: bfloat16 on a CPU with native "
+                        "bf16 dot products (AVX512-BF16, AMX), else float32 (docs/sparse.md)")
+
+
 def _point_flags(s, dims_default: str = "data.point_dims of --config, else 4",
                  inten_default: str = "data.intensity_max of --config, else 1") -> None:
     """``--point-dims`` and ``--intensity-max`` (how point files are read)."""
@@ -277,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--split", default="val")
     s.add_argument("--out", required=True)
     s.add_argument("--device", default=None)
+    _sparse_gemm_flag(s)
     _point_flags(s, "the checkpoint's data.point_dims", "the checkpoint's data.intensity_max")
     s.set_defaults(func=_command("parta2.cli.evaluate", "evaluate_from_args"))
 
@@ -318,6 +326,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "or openvino, .pt2 on torch; a .pt checkpoint runs on torch")
     s.add_argument("--threads", type=int, default=None,
                    help="intra-op threads of the --backend runtime (default: its own)")
+    _sparse_gemm_flag(s)
     _point_flags(s, "the checkpoint's data.point_dims", "the checkpoint's data.intensity_max")
     s.set_defaults(func=_command("parta2.cli.detect", "detect_from_args"))
 

@@ -114,6 +114,9 @@ def _load_detector(args) -> Detector:
     if path.suffix in (".onnx", ".pt2"):
         from parta2.export.runtime import ExportedDetector, runtime_available
 
+        if getattr(args, "sparse_gemm", None):
+            raise UsageError(f"--sparse-gemm applies to checkpoints; {path.name} is an exported "
+                             "file (its precision was fixed when it was exported)")
         backend = backend or ("torch" if path.suffix == ".pt2" else "onnxruntime")
         if (path.suffix == ".pt2") != (backend == "torch"):
             raise UsageError(f"--backend {backend} cannot run {path.name}: .onnx files run on "
@@ -125,7 +128,8 @@ def _load_detector(args) -> Detector:
     if backend not in (None, "torch"):
         raise UsageError(f"--backend {backend} runs exported files (parta2 export writes "
                          f"them); {path.name} is a checkpoint")
-    return Detector.from_checkpoint(args.checkpoint, device=args.device)
+    return Detector.from_checkpoint(args.checkpoint, device=args.device,
+                                    sparse_gemm=getattr(args, "sparse_gemm", None))
 
 
 def detect_from_args(args) -> int:

@@ -19,6 +19,8 @@ def evaluate_from_args(args) -> int:
                               ("intensity_max", getattr(args, "intensity_max", None)))
             if v is not None}
     extra = {"data_overrides": data} if data else {}
+    if getattr(args, "sparse_gemm", None):
+        extra["sparse_gemm"] = args.sparse_gemm
     result = evaluate_checkpoint(args.checkpoint, Path(args.data), args.split, out,
                                  device=args.device, **extra)
     if not result["num_frames"]:

@@ -8,6 +8,7 @@ or call :func:`model_from_checkpoint`, so tests can substitute stand-ins.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,6 +91,7 @@ class SkipRandomInit(TorchFunctionMode):
 def model_from_checkpoint(
     path: str | Path, device: str | torch.device | None = None,
     build_model: Callable[[Config], nn.Module] | None = None,
+    sparse_gemm: str | None = None,
 ) -> tuple[nn.Module, Config]:
     """The eval-mode model of a checkpoint and its run config.
 
@@ -102,6 +104,9 @@ def model_from_checkpoint(
     Args:
         device: default cuda if available, else cpu.
         build_model: ``(cfg) -> nn.Module`` (default ``parta2.model.build_model``).
+        sparse_gemm: ``float32`` / ``bfloat16`` / ``auto``: the sparse convolutions' GEMM
+            precision instead of the run config's ``model.sparse_gemm`` (``--sparse-gemm``;
+            docs/sparse.md): bf16 inference of a float32-trained checkpoint.
     Raises:
         CheckpointError: unreadable checkpoint, a config this parta2 cannot read,
             or weights that do not fit the model.
@@ -111,6 +116,12 @@ def model_from_checkpoint(
         cfg = config_from_dict(ckpt["config"])
     except ConfigError as exc:
         raise CheckpointError(f"{path}: the checkpoint's config is not valid here: {exc}") from exc
+    if sparse_gemm is not None:
+        try:
+            cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model,
+                                                                     sparse_gemm=sparse_gemm))
+        except ValueError as exc:
+            raise ConfigError(f"--sparse-gemm: {exc}") from exc
     if list(ckpt["class_names"]) != cfg.class_names:
         raise CheckpointError(f"{path}: class names {ckpt['class_names']} differ from the "
                               f"config's {cfg.class_names}")

@@ -224,7 +224,8 @@ def evaluate_model(
 
 def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, split: str,
                         out_dir: str | Path, *, device: str | None = None,
-                        data_overrides: dict | None = None) -> dict:
+                        data_overrides: dict | None = None,
+                        sparse_gemm: str | None = None) -> dict:
     """:func:`evaluate_model` of a checkpoint's model on ``split`` of a KITTI-layout
     ``data_root``, with the run config's batch size and loader workers (``parta2 evaluate``).
 
@@ -233,13 +234,15 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path, split: st
         data_overrides: ``data`` keys that replace the checkpoint config's for reading this
             dataset, e.g. ``{"point_dims": 5, "intensity_max": 255}`` (``--point-dims``,
             ``--intensity-max``).
+        sparse_gemm: the sparse convolutions' GEMM precision instead of the checkpoint
+            config's (``--sparse-gemm``, :func:`~parta2.engine.build.model_from_checkpoint`).
     Returns:
         the metrics.json content (also written to ``out_dir``).
     """
     import dataclasses
 
     check_split_inputs(data_root, split, out_dir)
-    model, cfg = model_from_checkpoint(checkpoint, device=device)
+    model, cfg = model_from_checkpoint(checkpoint, device=device, sparse_gemm=sparse_gemm)
     if data_overrides:
         try:
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **data_overrides))

@@ -86,6 +86,33 @@ def test_car_points_are_not_all_on_the_box_faces(heading):
         assert _inside_share(car, heading) > 0.15, body
 
 
+
+def _bright_returns(template, heading, threshold=0.7):
+    """Returns brighter than ``threshold`` of an object alone on flat ground 15 m ahead
+    (heading 0: seen from behind; pi: from the front)."""
+    scene = Scene(GroundModel(z0=-1.73))
+    obj = scene.add(template, 15.0, 0.0, heading)
+    frame = simulate_scene(scene, seed=0)
+    own = frame.point_owner == scene.objects.index(obj)
+    assert own.sum() > 200
+    return int((frame.points[own, 3] > threshold).sum())
+
+
+@pytest.mark.parametrize("name", ["Car", "Van", "Truck"])
+def test_rear_reflectors_tell_the_back_from_the_front(name):
+    """Rear: number plate and two lamp reflectors; front: the plate alone. So the rear shows
+    clearly more bright returns than the front (a front/back cue in the intensity), and both
+    show some (paint never returns above 0.7)."""
+    bodies = ob.CAR_BODIES if name == "Car" else ("",)
+    for body in bodies:
+        kw = {"body": body} if body else {}
+        t = ob.BUILDERS[name](np.random.default_rng(1), **kw)
+        assert t.reflectivity[t.reflectivity < ob.RETRO_REFLECTIVITY].max() < 0.7
+        rear, front = _bright_returns(t, 0.0), _bright_returns(t, np.pi)
+        assert front > 0, body
+        assert rear >= 2 * front, (body, rear, front)
+
+
 # --- scenes ---------------------------------------------------------------------------
 from parta2.data.synthetic import random_scene, simulate_frame  # noqa: E402
 from parta2.data.synthetic.ground import CrossStreet  # noqa: E402

@@ -99,3 +99,28 @@ def test_detect_errors(toy_checkpoint, toy_builder, tmp_path, capsys):
     rc = main(["detect", "--checkpoint", str(bad), str(tmp_path / "p.npy"), "--out",
                str(tmp_path / "o")])
     assert rc == 1 and "not a readable parta2 checkpoint" in capsys.readouterr().err
+
+
+def test_sparse_gemm_flag_reaches_the_model_config(toy_checkpoint, monkeypatch, clouds, tmp_path,
+                                                   capsys):
+    """``--sparse-gemm`` (detect, evaluate) replaces the checkpoint config's model.sparse_gemm
+    before the model is built (the builder then sets every sparse convolution, tested in
+    tests/sparse/test_gemm_precision.py); an exported file refuses it."""
+    from parta2.errors import ConfigError
+
+    seen = []
+    monkeypatch.setattr(engine_build, "_build_model",
+                        lambda cfg: seen.append(cfg.model.sparse_gemm) or ToyModel())
+    files, _ = clouds
+    assert main(["detect", "--checkpoint", str(toy_checkpoint), str(files[0]), "--out",
+                 str(tmp_path / "a"), "--sparse-gemm", "bfloat16"]) == 0
+    assert main(["detect", "--checkpoint", str(toy_checkpoint), str(files[0]), "--out",
+                 str(tmp_path / "b")]) == 0
+    assert seen == ["bfloat16", "float32"]
+    with pytest.raises(ConfigError, match="sparse_gemm"):
+        engine_build.model_from_checkpoint(toy_checkpoint, "cpu", sparse_gemm="half")
+    onnx = tmp_path / "m.onnx"
+    onnx.write_bytes(b"")
+    assert main(["detect", "--checkpoint", str(onnx), str(files[0]), "--out", str(tmp_path / "c"),
+                 "--backend", "onnxruntime", "--sparse-gemm", "auto"]) != 0
+    assert "--sparse-gemm applies to checkpoints" in capsys.readouterr().err

@@ -16,6 +16,7 @@ import json
 import subprocess
 import sys
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -51,12 +52,30 @@ def frames() -> list[np.ndarray]:
     return [np.ascontiguousarray(p, dtype=np.float32) for p in out]
 
 
+# Random weights give every RoI with no points inside the same score; among boxes tied to
+# this many digits the NMS order (so which of them survive) is the runtime's rounding.
+TIE_TOL = 1e-6
+
+
 def assert_same_detections(ref, boxes, scores, labels, where: str) -> None:
     """Box for box: the same count, 3D IoU >= 0.999 (or parameters within 1 mm + 1e-5
-    relative) pairwise, scores within 1e-4, labels."""
-    k, m = torch.as_tensor(scores).numel(), matched_boxes(ref, boxes, scores, labels)
-    assert k == len(ref.boxes) and m == k, \
-        f"{where}: {m} of {len(ref.boxes)} eager boxes matched, {k} given"
+    relative) pairwise, scores within 1e-4, labels. Boxes whose score ties another's
+    (``TIE_TOL``) need only come in the same number per score and label."""
+    scores, labels = torch.as_tensor(scores).reshape(-1), torch.as_tensor(labels).reshape(-1)
+    k = scores.numel()
+    assert k == len(ref.boxes), f"{where}: {k} boxes given, eager gave {len(ref.boxes)}"
+    ref_s = ref.scores.double()
+    tied = ((ref_s[:, None] - ref_s[None]).abs() <= TIE_TOL).sum(1) > 1
+    for i in tied.nonzero().flatten().tolist():
+        s, c = float(ref_s[i]), int(ref.labels[i])
+        n_ref = int((((ref_s - s).abs() <= TIE_TOL) & (ref.labels == c)).sum())
+        n_out = int((((scores.double() - s).abs() <= TIE_TOL) & (labels == c)).sum())
+        assert n_out == n_ref, f"{where}: {n_out} boxes of score {s:.6f}, eager gave {n_ref}"
+    strict = replace(ref, boxes=ref.boxes[~tied], scores=ref.scores[~tied],
+                     labels=ref.labels[~tied])
+    m = matched_boxes(strict, boxes, scores, labels)
+    assert m == len(strict.boxes), \
+        f"{where}: {m} of {len(strict.boxes)} untied eager boxes matched"
 
 
 # Another runtime rounds differently (its GEMMs sum in another order), and a random-weight

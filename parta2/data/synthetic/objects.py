@@ -143,6 +143,30 @@ def _paint(rng):
 
 
 GLASS_REFLECTIVITY, GLASS_DROPOUT = 0.08, 0.55  # windows: dark and mostly no return
+# Retro-reflectors: number plates (front and rear) and the red reflex reflectors of the rear
+# lamps return the laser almost straight back, so they are the brightest parts of a vehicle.
+RETRO_REFLECTIVITY = 0.9  # as the retro-reflective sign plates
+PLATE = (0.52, 0.11)  # m, width x height: the EU plate (Council Regulation (EC) No 2411/98)
+LAMP_DEPTH = 0.04  # m: reflectors stand this far proud of the body face they sit on
+FACE_SETBACK = 0.01  # m: the body face behind a reflector is set back by this much
+
+
+def _retro_reflectors(b: _Builder, L: float, W: float, plate_z: tuple[float, float],
+                      lamp_z: tuple[float, float] | None, lamp_w: float, front: bool) -> None:
+    """A number plate on the front (``front``) or rear face (x = +-L/2), and on the rear two
+    lamp reflectors at its outer corners (``lamp_z`` bottom/top, ``lamp_w`` wide).
+
+    Rear reflex reflectors are mandatory at the rear only (UNECE Regulation No. 48, rear
+    retro-reflectors, non-triangular), so the rear carries three bright patches and the front
+    one: a front/back cue in the intensity, as on real scans."""
+    x0, x1 = (L / 2 - LAMP_DEPTH, L / 2) if front else (-L / 2, -L / 2 + LAMP_DEPTH)
+    pw = min(PLATE[0], 0.45 * W) / 2
+    b.box((x0, -pw, plate_z[0]), (x1, pw, plate_z[1]), RETRO_REFLECTIVITY)
+    if lamp_z is not None:
+        for sy in (1, -1):
+            y_out, y_in = sy * (W / 2 - 0.03), sy * (W / 2 - 0.03 - lamp_w)
+            b.box((x0, min(y_out, y_in), lamp_z[0]), (x1, max(y_out, y_in), lamp_z[1]),
+                  RETRO_REFLECTIVITY)
 
 
 def car(rng: np.random.Generator, size=None, name: str = "Car", body: str | None = None) -> Template:
@@ -156,8 +180,10 @@ def car(rng: np.random.Generator, size=None, name: str = "Car", body: str | None
     line and ground clearance (SUV high, MPV low belt, short bonnet) and the wheel size.
     Like a real car the shape is clearly not symmetric front to back: the bonnet in
     front is lower than the rear (boot or cabin), the cabin sits behind the middle and
-    the windscreen steps up from the bonnet. A front/back-symmetric car would make the
-    heading, and with it the part locations x and y, unobservable from the points.
+    the windscreen steps up from the bonnet; and in the intensity, the rear shows a number
+    plate and two lamp reflectors, the front a plate alone (``_retro_reflectors``). A
+    front/back-symmetric car would make the heading, and with it the part locations x and
+    y, unobservable from the points.
     """
     l, w, h = size or sample_size(name, rng)
     if body is None:
@@ -184,8 +210,12 @@ def car(rng: np.random.Generator, size=None, name: str = "Car", body: str | None
         cab_rear = -L / 2 + float(rng.uniform(0.04, 0.12))
     screen = float(rng.uniform(0.25, 0.4))  # windscreen step, in front of the cabin
     hood_drop = H * float(rng.uniform(0.06, 0.12))
-    b.box((-L / 2, -W / 2, floor), (cab_front, W / 2, belt), paint)  # rear body
-    b.box((cab_front, -W / 2, floor), (L / 2, W / 2, belt - hood_drop), paint)  # bonnet
+    b.box((-L / 2 + FACE_SETBACK, -W / 2, floor), (cab_front, W / 2, belt), paint)  # rear body
+    b.box((cab_front, -W / 2, floor), (L / 2 - FACE_SETBACK, W / 2, belt - hood_drop),
+          paint)  # bonnet
+    _retro_reflectors(b, L, W, (floor + 0.05, floor + 0.05 + PLATE[1]), None, 0.0, front=True)
+    _retro_reflectors(b, L, W, (floor + 0.2, floor + 0.2 + PLATE[1]),
+                      (belt - 0.2, belt - 0.06), 0.18 * W, front=False)
     inset = float(rng.uniform(0.04, 0.08) if body in ("suv", "mpv") else rng.uniform(0.06, 0.12))
     roof = 0.05
     hatch = L * float(rng.uniform(0.06, 0.1)) if body == "hatchback" else 0.0
@@ -215,9 +245,13 @@ def van(rng: np.random.Generator, size=None) -> Template:
         for sy in (1, -1):
             b.add(CYL_Y, (sx * (L / 2 - 0.9), sy * (W / 2 - 0.12), rw), (rw, 0.11, rw), 0.05)
     belt = 0.45 * H
-    b.box((-L / 2, -W / 2, 0.5 * rw), (L / 2, W / 2, belt), paint)
+    b.box((-L / 2 + FACE_SETBACK, -W / 2, 0.5 * rw), (L / 2 - FACE_SETBACK, W / 2, belt), paint)
     bonnet = float(rng.uniform(0.5, 0.9))
-    b.box((-L / 2, -W / 2, belt), (L / 2 - bonnet - 0.5, W / 2, H), paint)
+    b.box((-L / 2 + FACE_SETBACK, -W / 2, belt), (L / 2 - bonnet - 0.5, W / 2, H), paint)
+    _retro_reflectors(b, L, W, (0.5 * rw + 0.05, 0.5 * rw + 0.05 + PLATE[1]), None, 0.0,
+                      front=True)
+    _retro_reflectors(b, L, W, (0.5 * rw + 0.2, 0.5 * rw + 0.2 + PLATE[1]),
+                      (belt + 0.1, belt + 0.5), 0.12, front=False)
     b.box((L / 2 - bonnet - 0.5, -W / 2 + 0.05, belt), (L / 2 - bonnet, W / 2 - 0.05, H - 0.1),
           GLASS_REFLECTIVITY, drop=GLASS_DROPOUT)
     return b.build(LABEL_MARGIN)
@@ -233,9 +267,13 @@ def truck(rng: np.random.Generator, size=None) -> Template:
         for sy in (1, -1):
             b.add(CYL_Y, (x, sy * (W / 2 - 0.2), rw), (rw, 0.18, rw), 0.05)
     cab = float(rng.uniform(1.9, 2.4))
-    b.box((L / 2 - cab, -W / 2, 0.6), (L / 2, W / 2, 0.82 * H), float(rng.choice([0.3, 0.6])))
-    b.box((-L / 2, -W / 2 + 0.3, 0.55), (L / 2 - cab, W / 2 - 0.3, 1.0), 0.1)
-    b.box((-L / 2, -W / 2, 1.0), (L / 2 - cab - 0.25, W / 2, H), float(rng.uniform(0.3, 0.7)))
+    b.box((L / 2 - cab, -W / 2, 0.6), (L / 2 - FACE_SETBACK, W / 2, 0.82 * H),
+          float(rng.choice([0.3, 0.6])))
+    b.box((-L / 2 + FACE_SETBACK, -W / 2 + 0.3, 0.55), (L / 2 - cab, W / 2 - 0.3, 1.0), 0.1)
+    b.box((-L / 2 + FACE_SETBACK, -W / 2, 1.0), (L / 2 - cab - 0.25, W / 2, H),
+          float(rng.uniform(0.3, 0.7)))
+    _retro_reflectors(b, L, W, (0.65, 0.65 + PLATE[1]), None, 0.0, front=True)
+    _retro_reflectors(b, L, W, (0.7, 0.7 + PLATE[1]), (1.05, 1.25), 0.3, front=False)
     return b.build(LABEL_MARGIN)
 
 
