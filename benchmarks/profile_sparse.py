@@ -1,6 +1,6 @@
 """Where the sparse UNet's time goes: rulebook, gather, GEMM, scatter, the rest.
 
-    .venv/bin/python benchmarks/profile_sparse.py [--threads 1 2] [--runs 3]
+    .venv/bin/python benchmarks/profile_sparse.py [--threads 1 2] [--runs 3] [--gemm bfloat16]
 
 The network and input of ``bench_sparse.py`` (OpenPCDet's UNetV2 on a simulated ~18k-voxel
 KITTI-like scan), parta2's sparse engine. Each forward (eval, no grad) and forward + backward
@@ -12,6 +12,8 @@ KITTI-like scan), parta2's sparse engine. Each forward (eval, no grad) and forwa
 * ``gemm``: ``mm`` / ``bmm`` / ``baddbmm`` (the per-offset products, the centre offset);
 * ``scatter``: the sparse 0/1 matrix products (``addmm``: outputs, input gradients),
   ``index_add_`` / ``index_fill_`` (weight-gradient reduction, padding);
+* ``cast``: dtype conversions (``aten::to`` / ``_to_copy`` / ``copy_``: with ``--gemm
+  bfloat16`` the features and weights to bf16 and the products back);
 * ``other``: BatchNorm, ReLU, concatenation, copies, allocation, Python and autograd
   overhead.
 
@@ -39,14 +41,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_sparse  # noqa: E402
 
 import parta2.sparse.modules as sparse_modules  # noqa: E402
+from parta2.sparse.backend import GEMM_PRECISIONS, set_gemm_precision  # noqa: E402
 from parta2.sparse.rulebook import Rulebook  # noqa: E402
 
-BUCKETS = ("rulebook", "gather", "gemm", "scatter", "other")
+BUCKETS = ("rulebook", "gather", "gemm", "scatter", "cast", "other")
 _GEMM = {"aten::mm", "aten::bmm", "aten::baddbmm"}
 # the sparse CSR product ``out.addmm_(S, y)`` is recorded as aten::addmm (the dense engine
 # uses mm/bmm only: no reduction here exceeds MAX_REDUCTION)
 _SCATTER = {"aten::addmm", "aten::addmm_", "aten::index_add_", "aten::index_fill_",
             "aten::scatter_add_"}
+_CAST = {"aten::to", "aten::_to_copy", "aten::copy_"}
 _LABEL = "parta2.rulebook"
 
 
@@ -78,6 +82,8 @@ def _bucket(event) -> str:
         return "gemm"
     if event.name in _SCATTER:
         return "scatter"
+    if event.name in _CAST:
+        return "cast"
     return "other"
 
 
@@ -93,12 +99,13 @@ def _profile(fn) -> tuple[float, dict[str, float]]:
     return wall, shares
 
 
-def profile(threads: int, runs: int) -> dict:
+def profile(threads: int, runs: int, gemm: str = "float32") -> dict:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     lib = bench_sparse._lib("torch")
     feats, idx = bench_sparse.voxelize(bench_sparse.simulate_scan())
     net = bench_sparse.build_unet(lib)
+    set_gemm_precision(net, gemm)
     r1 = r2 = None
 
     def forward():
@@ -110,7 +117,7 @@ def profile(threads: int, runs: int) -> dict:
         out, bev, _ = net(lib.tensor(feats, idx))
         ((out.features * r1).sum() + (bev.features * r2).sum()).backward()
 
-    result = {"threads": threads, "voxels": int(idx.shape[0])}
+    result = {"threads": threads, "gemm": gemm, "voxels": int(idx.shape[0])}
     net.eval()
     u1, bev, _ = forward()
     g = torch.Generator().manual_seed(1)
@@ -133,14 +140,16 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--gemm", choices=GEMM_PRECISIONS, default="float32",
+                    help="the convolutions' GEMM precision (model.sparse_gemm)")
     args = ap.parse_args(argv)
     _instrument()
-    print(f"sparse UNet profile, {cpu_name()}, torch {torch.__version__}")
+    print(f"sparse UNet profile, {cpu_name()}, torch {torch.__version__}, {args.gemm} GEMMs")
     print("threads  pass     wall ms (profiled)  " + "  ".join(f"{b:>9s}" for b in BUCKETS)
           + "   (self CPU ms, share of their sum)")
     out = {}
     for t in args.threads:
-        r = out[t] = profile(t, args.runs)
+        r = out[t] = profile(t, args.runs, args.gemm)
         for name in ("forward", "fwd_bwd"):
             f = r[name]
             total = sum(f[b] for b in BUCKETS) or 1.0
