@@ -12,8 +12,8 @@ KITTI-like scan), parta2's sparse engine. Each forward (eval, no grad) and forwa
 * ``gemm``: ``mm`` / ``bmm`` / ``baddbmm`` (the per-offset products, the centre offset);
 * ``scatter``: the sparse 0/1 matrix products (``addmm``: outputs, input gradients),
   ``index_add_`` / ``index_fill_`` (weight-gradient reduction, padding);
-* ``cast``: dtype conversions (``aten::to`` / ``_to_copy`` / ``copy_``: with ``--gemm
-  bfloat16`` the features and weights to bf16 and the products back);
+* ``cast``: ``aten::to`` / ``_to_copy`` / ``copy_``: with ``--gemm bfloat16`` mostly the
+  features and weights to bf16 and the products back, in float32 the few plain copies;
 * ``other``: BatchNorm, ReLU, concatenation, copies, allocation, Python and autograd
   overhead.
 

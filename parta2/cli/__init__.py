@@ -209,8 +209,13 @@ def cmd_demo(args) -> int:
 # --------------------------------------------------------------------------- parser
 
 
+#: parta2.sparse.backend.GEMM_PRECISIONS, spelt out so that building the parser imports no
+#: torch (tests/engine/test_detect.py checks that the two agree)
+SPARSE_GEMM_CHOICES = ("float32", "bfloat16", "auto")
+
+
 def _sparse_gemm_flag(s) -> None:
-    s.add_argument("--sparse-gemm", choices=["float32", "bfloat16", "auto"], default=None,
+    s.add_argument("--sparse-gemm", choices=SPARSE_GEMM_CHOICES, default=None,
                    help="GEMM precision of the sparse convolutions (default: the checkpoint "
                         "config's model.sparse_gemm); auto: bfloat16 on a CPU with native "
                         "bf16 dot products (AVX512-BF16, AMX), else float32 (docs/sparse.md)")
@@ -393,7 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--fast", action="store_true", help="a much smaller run (smoke test)")
     s.add_argument("--epochs", type=int, default=None,
                    help="training epochs over the 240 frames (default the demo config's 3: "
-                        "720 steps; 6 gave 60.9/66.7 vs 30.8/42.3 AP in twice the time)")
+                        "720 steps; twice the steps gave far more AP: docs/synthetic-data.md)")
     s.set_defaults(func=cmd_demo)
     for s in sub.choices.values():  # also after the command: parta2 detect ... --debug
         s.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,

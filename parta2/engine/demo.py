@@ -112,7 +112,8 @@ def run_demo(out: Path, fast: bool = False, epochs: int | None = None) -> int:
 
     ``epochs``: training epochs instead of the plan's (the cosine schedule follows the new
     length). The demo's AP grows with its steps: 1440 instead of 720 gave Car 3D AP 60.9 /
-    66.7 against 30.8 / 42.3 (seeds 0 / 1) on an AMD Zen 5 (docs/synthetic-data.md)."""
+    66.7 against 30.8 / 42.3 (seeds 0 / 1) on an AMD Zen 5 before the cars had
+    retro-reflectors, 61.1 against 41.7 (seed 0) after (docs/synthetic-data.md)."""
     plan = FAST if fast else FULL
     if epochs is not None:
         if epochs < 1:

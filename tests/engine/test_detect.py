@@ -106,7 +106,11 @@ def test_sparse_gemm_flag_reaches_the_model_config(toy_checkpoint, monkeypatch, 
     """``--sparse-gemm`` (detect, evaluate) replaces the checkpoint config's model.sparse_gemm
     before the model is built (the builder then sets every sparse convolution, tested in
     tests/sparse/test_gemm_precision.py); an exported file refuses it."""
+    from parta2.cli import SPARSE_GEMM_CHOICES
     from parta2.errors import ConfigError
+    from parta2.sparse.backend import GEMM_PRECISIONS
+
+    assert SPARSE_GEMM_CHOICES == GEMM_PRECISIONS
 
     seen = []
     monkeypatch.setattr(engine_build, "_build_model",

@@ -64,12 +64,11 @@ def assert_same_detections(ref, boxes, scores, labels, where: str) -> None:
     scores, labels = torch.as_tensor(scores).reshape(-1), torch.as_tensor(labels).reshape(-1)
     k = scores.numel()
     assert k == len(ref.boxes), f"{where}: {k} boxes given, eager gave {len(ref.boxes)}"
-    ref_s = ref.scores.double()
+    ref_s, out_s = ref.scores.double(), scores.double()
     tied = ((ref_s[:, None] - ref_s[None]).abs() <= TIE_TOL).sum(1) > 1
-    for i in tied.nonzero().flatten().tolist():
-        s, c = float(ref_s[i]), int(ref.labels[i])
+    for s, c in {(float(ref_s[i]), int(ref.labels[i])) for i in tied.nonzero().flatten()}:
         n_ref = int((((ref_s - s).abs() <= TIE_TOL) & (ref.labels == c)).sum())
-        n_out = int((((scores.double() - s).abs() <= TIE_TOL) & (labels == c)).sum())
+        n_out = int((((out_s - s).abs() <= TIE_TOL) & (labels == c)).sum())
         assert n_out == n_ref, f"{where}: {n_out} boxes of score {s:.6f}, eager gave {n_ref}"
     strict = replace(ref, boxes=ref.boxes[~tied], scores=ref.scores[~tied],
                      labels=ref.labels[~tied])
