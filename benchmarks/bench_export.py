@@ -97,6 +97,7 @@ def main(argv: list[str] | None = None) -> dict:
     from parta2.export.compare import box_counts
     from parta2.export.exporter import export_detector
     from parta2.model.builder import build_model as build_parta2
+    from parta2.sparse.backend import set_gemm_precision
 
     if args.checkpoint:
         model, cfg = model_from_checkpoint(args.checkpoint, "cpu")
@@ -105,6 +106,8 @@ def main(argv: list[str] | None = None) -> dict:
                                         "model.proposal.test.score_threshold=0.0"])
         torch.manual_seed(0)
         model = build_parta2(cfg.model, cfg.class_names)
+    # the exported graph computes in float32 (the gather engine), so does the eager reference
+    set_gemm_precision(model, "float32")
     det = Detector(model.eval(), cfg)
     frames = _frames(args.frames + 1, cfg, args.varied)
     if not args.checkpoint:  # else activations shrink to ~1e-7 and every score ties at 0.5

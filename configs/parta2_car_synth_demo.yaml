@@ -3,7 +3,13 @@
 # architecture (channels, heads, RoI-aware pooling 14^3, sparse part aggregation) with these
 # budget choices, all for speed on a short run:
 #   - one class (Car: the class the demo reports), so one anchor size and class-agnostic heads;
-#   - batch 1, 64 training RoIs per frame (of 256 proposals), shared FC 256 x 3 (OpenPCDet's
+#   - batch 1 per training process: `parta2 demo` trains in 2 processes of 1 thread on a CPU
+#     with 2 or more cores (parta2/engine/launch.py), so its 3 epochs are 360 steps of 2
+#     frames (`parta2 train` in one process: 720 steps of 1);
+#   - bf16 GEMM operands (float32 sums) in the sparse convolutions where the CPU has native
+#     bf16 (model.sparse_gemm: auto; float32 elsewhere): on one thread the training step is
+#     about a quarter shorter (benchmarks/RESULTS.md);
+#   - 64 training RoIs per frame (of 256 proposals), shared FC 256 x 3 (OpenPCDet's
 #     PartA2 width; DESIGN.md's 512 x 3 doubles the largest weight matrix);
 #   - two jittered copies of every GT box as extra stage-II training RoIs (so stage II learns
 #     from the first step, before stage I proposes well; roi_head.jittered_gt_rois);
@@ -28,7 +34,9 @@
 #   [1.6, 0.8, 0.8] 65.2 (`make demo`), 67.2 / 64.3, [2.4, 1.2, 1.2] 66.0 (seed 0);
 #   docs/engine.md, "What limits the demo's AP". On the varied world this config gave 45.3
 #   (AMD Zen 2), 30.8 and 42.3 (AMD Zen 5, seeds 0 and 1), and 60.9 / 66.7 with
-#   train.epochs=6 (`parta2 demo --epochs 6`, twice the time; docs/synthetic-data.md).
+#   train.epochs=6 (`parta2 demo --epochs 6`, twice the time; docs/synthetic-data.md); with
+#   retro-reflectors on the cars 41.7 (one process), then in 2 processes 41.8 with bf16
+#   GEMMs (the demo: 11.0 minutes) and 48.9 in float32 (Zen 5, seed 0, one run each).
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
 #   features, docs/model-stage-two.md, but the whole demo with it gave 22.9 vs 25.9 with the
 #   old recipe: within the run-to-run spread, so the paper's head stays here.)
@@ -52,6 +60,7 @@ model:
   variant: anchor
   stage_one_only: false
   use_part_supervision: true
+  sparse_gemm: auto                    # bf16 GEMMs where the CPU has native bf16 (see the top)
   backbone:
     input_channels: 4                  # mean x, y, z + intensity (OpenPCDet; the paper: x, y, z)
     encoder_channels: [16, 32, 64, 64]

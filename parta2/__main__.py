@@ -4,4 +4,5 @@ import sys
 
 from parta2.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not when spawn imports it as __mp_main__ (engine.launch)
+    sys.exit(main())

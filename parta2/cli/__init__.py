@@ -203,7 +203,7 @@ def cmd_export(args) -> int:
 
 def cmd_demo(args) -> int:
     demo_main = _need("parta2.engine.demo", "run_demo")
-    return demo_main(Path(args.out), fast=args.fast, epochs=args.epochs)
+    return demo_main(Path(args.out), fast=args.fast, epochs=args.epochs, procs=args.procs)
 
 
 # --------------------------------------------------------------------------- parser
@@ -397,8 +397,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="demo_out")
     s.add_argument("--fast", action="store_true", help="a much smaller run (smoke test)")
     s.add_argument("--epochs", type=int, default=None,
-                   help="training epochs over the 240 frames (default the demo config's 3: "
-                        "720 steps; twice the steps gave far more AP: docs/synthetic-data.md)")
+                   help="training epochs over the 240 frames (default the demo config's 3; "
+                        "more epochs give more AP in more time: docs/synthetic-data.md)")
+    s.add_argument("--procs", type=int, default=None,
+                   help="training processes, each with a share of the cores (default: 2 on a "
+                        "CPU with 2 or more cores, 1 with CUDA); each step sees one frame "
+                        "per process")
     s.set_defaults(func=cmd_demo)
     for s in sub.choices.values():  # also after the command: parta2 detect ... --debug
         s.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,

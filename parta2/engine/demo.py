@@ -32,15 +32,17 @@ from pathlib import Path
 from parta2.data.database import build_database
 from parta2.data.kitti import read_split
 from parta2.data.synthetic import generate_dataset
+from parta2.engine.build import Components
 from parta2.engine.config import load_config
 from parta2.engine.evaluate import evaluate_checkpoint, summary_lines
 from parta2.engine.inference import Detector
+from parta2.engine.launch import train_processes, usable_cores
 from parta2.engine.train import train
 from parta2.errors import Parta2Error
 from parta2.viz.pictures import write_pictures
 from parta2.viz.sources import viz_frames
 
-__all__ = ["DemoPlan", "FULL", "FAST", "run_demo"]
+__all__ = ["DemoPlan", "FULL", "FAST", "default_processes", "run_demo"]
 
 _MARKER = ".parta2-demo"
 
@@ -58,8 +60,10 @@ class DemoPlan:
 
 
 # The demo config (configs/parta2_car_synth_demo.yaml) holds the budget choices: Car only,
-# batch 1, 3 epochs, no evaluation during training (the demo evaluates last.pt once,
-# afterwards). FULL: 240 training frames x 3 epochs = 720 steps; FAST: a smoke test.
+# batch 1 per process, 3 epochs, bf16 sparse GEMMs where the CPU has them, no evaluation
+# during training (the demo evaluates last.pt once, afterwards). FULL: 240 training frames x
+# 3 epochs = 720 frames, in 360 steps of 2 frames with the default 2 processes; FAST: a
+# smoke test.
 FULL = DemoPlan(frames=270, val_fraction=1 / 9, config="parta2_car_synth_demo.yaml")
 FAST = DemoPlan(frames=4, val_fraction=0.5, config="parta2_car_synth_demo.yaml",
                 overrides=["train.epochs=1", "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]",
@@ -107,14 +111,32 @@ def _pictures(out: Path, checkpoint: Path, data: Path, plan: DemoPlan) -> list[P
     return [out / f"{i}_bev.png" for i in ids]
 
 
-def run_demo(out: Path, fast: bool = False, epochs: int | None = None) -> int:
+def default_processes() -> int:
+    """Training processes of the demo: 2 on a CPU with 2 or more cores (two 1-thread
+    processes beat one 2-thread process: ``parta2.engine.launch``), else 1; 1 with CUDA."""
+    import torch
+
+    if torch.cuda.is_available():
+        return 1
+    return min(2, usable_cores())
+
+
+def run_demo(out: Path, fast: bool = False, epochs: int | None = None,
+             procs: int | None = None, components: Components | None = None) -> int:
     """Synthesise, train, evaluate and draw (see the module doc); returns 0.
 
     ``epochs``: training epochs instead of the plan's (the cosine schedule follows the new
-    length). The demo's AP grows with its steps: 1440 instead of 720 gave Car 3D AP 60.9 /
-    66.7 against 30.8 / 42.3 (seeds 0 / 1) on an AMD Zen 5 before the cars had
-    retro-reflectors, 61.1 against 41.7 (seed 0) after (docs/synthetic-data.md)."""
+    length). The demo's AP grows with the frames it trains on: 1440 frames instead of 720
+    gave Car 3D AP 60.9 / 66.7 against 30.8 / 42.3 (seeds 0 / 1) on an AMD Zen 5 before the
+    cars had retro-reflectors, 61.1 against 41.7 (seed 0) after (docs/synthetic-data.md).
+
+    ``procs``: training processes (default :func:`default_processes`), each with an equal
+    share of the cores; every step then sees ``procs`` frames, so the same epochs take
+    ``procs`` times fewer steps. ``components``: the model and data builders (tests)."""
     plan = FAST if fast else FULL
+    procs = default_processes() if procs is None else procs
+    if procs < 1:
+        raise Parta2Error(f"demo: --procs must be >= 1, got {procs}")
     if epochs is not None:
         if epochs < 1:
             raise Parta2Error(f"demo: --epochs must be >= 1, got {epochs}")
@@ -131,8 +153,15 @@ def run_demo(out: Path, fast: bool = False, epochs: int | None = None) -> int:
     print(build_database(data, split="train", classes=cfg.class_names, progress=False))
     t_data = time.perf_counter() - t0
 
-    print(f"[2/4] training ({plan.config} {' '.join(plan.overrides)}) -> {out / 'run'}")
-    result = train(cfg, data, out / "run")
+    threads = max(1, usable_cores() // procs)
+    how = (f"{procs} processes x {threads} thread{'s' if threads > 1 else ''}" if procs > 1
+           else "1 process")
+    print(f"[2/4] training ({plan.config} {' '.join(plan.overrides)}; {how}) -> {out / 'run'}")
+    if procs > 1:
+        result = train_processes(cfg, data, out / "run", nprocs=procs, threads=threads,
+                                 components=components)
+    else:
+        result = train(cfg, data, out / "run", components=components)
     t_train = time.perf_counter() - t0 - t_data
     checkpoint = result.last_checkpoint
 
@@ -150,7 +179,7 @@ def run_demo(out: Path, fast: bool = False, epochs: int | None = None) -> int:
     lines = summary_lines(metrics) + [
         "",
         f"parta2 demo{' --fast' if fast else ''}: {plan.frames} synthetic frames, "
-        f"{result.step} training steps, {total / 60:.1f} min "
+        f"{result.step} training steps ({how}), {total / 60:.1f} min "
         f"(data {t_data:.0f} s, training {t_train:.0f} s)",
         "Car 3D AP (R40, moderate) on the synthetic val split: "
         + (f"{ap:.2f}" if ap is not None else "n/a"),

@@ -17,6 +17,7 @@ this folder on sys.path) so that spawned processes can unpickle it.
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -137,36 +138,46 @@ class ToyCollator:
         return toy_collate(frames, None, self.training, g, drop=self.drop)
 
 
+def _toy_model(cfg, dropout: float = 0.2, nan_after: int | None = None,
+               sleep: float = 0.0) -> ToyModel:
+    return ToyModel(dropout=dropout, nan_after=nan_after, sleep=sleep)
+
+
+def _toy_dataset(cfg, root: Path, split: str, training: bool, num_frames: int = 12):
+    ds = ToyDataset(num_frames=num_frames, seed=cfg.data.seed)
+    ds.training = training
+    return ds
+
+
+def _toy_loader(dataset, cfg, batch_size, num_workers, sampler=None, drop: bool = True,
+                loader_generator: bool = True):
+    gen = torch.Generator().manual_seed(cfg.train.seed) if loader_generator else None
+    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
+                      collate_fn=ToyCollator(dataset, dataset.training, drop), generator=gen,
+                      persistent_workers=num_workers > 0)
+
+
 def toy_model_on_real_data(nan_after: int | None = None) -> Components:
-    """The toy model with parta2's KittiDataset and DataLoader (real frames, real collate)."""
+    """The toy model with parta2's KittiDataset and DataLoader (real frames, real collate).
+    Picklable (module-level functions), so spawned training processes can take it."""
     from parta2.engine.build import default_components
 
     real = default_components()
-    return Components(lambda cfg: ToyModel(nan_after=nan_after), real.build_dataset,
+    return Components(partial(_toy_model, nan_after=nan_after), real.build_dataset,
                       real.make_loader)
 
 
 def toy_components(num_frames: int = 12, dropout: float = 0.2, nan_after: int | None = None,
                    drop: bool = True, sleep: float = 0.0, loader_generator: bool = True
                    ) -> Components:
-    """``loader_generator=False``: DataLoaders without their own generator, which draw their
+    """The toy model, dataset and loader; picklable (module-level functions).
+
+    ``loader_generator=False``: DataLoaders without their own generator, which draw their
     worker base seed from the global torch RNG at every ``iter()`` (the engine must shield
     the model's RNG stream from that)."""
-    def build_model(cfg):
-        return ToyModel(dropout=dropout, nan_after=nan_after, sleep=sleep)
-
-    def build_dataset(cfg, root: Path, split: str, training: bool):
-        ds = ToyDataset(num_frames=num_frames, seed=cfg.data.seed)
-        ds.training = training
-        return ds
-
-    def make_loader(dataset, cfg, batch_size, num_workers, sampler=None):
-        gen = torch.Generator().manual_seed(cfg.train.seed) if loader_generator else None
-        return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=num_workers,
-                          collate_fn=ToyCollator(dataset, dataset.training, drop), generator=gen,
-                          persistent_workers=num_workers > 0)
-
-    return Components(build_model, build_dataset, make_loader)
+    return Components(partial(_toy_model, dropout=dropout, nan_after=nan_after, sleep=sleep),
+                      partial(_toy_dataset, num_frames=num_frames),
+                      partial(_toy_loader, drop=drop, loader_generator=loader_generator))
 
 
 def toy_config(overrides: list[str] | None = None):

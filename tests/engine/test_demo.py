@@ -8,9 +8,10 @@ code in test_resume_real_model.py and in ``make demo``.
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
-from engine_toy import ToyModel
+from engine_toy import ToyModel, toy_model_on_real_data
 
 import parta2.engine.build as engine_build
 from parta2.engine.demo import run_demo
@@ -20,7 +21,7 @@ from parta2.errors import Parta2Error
 def test_fast_demo_end_to_end(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(engine_build, "_build_model", lambda cfg: ToyModel())
     out = tmp_path / "demo"
-    assert run_demo(out, fast=True) == 0
+    assert run_demo(out, fast=True, procs=1) == 0
     text = capsys.readouterr().out
     assert "Car 3D AP (R40, moderate)" in text and str(out / "kitti_table.txt") in text
     for name in ("kitti_table.txt", "summary.txt", "run/checkpoints/last.pt", "run/loss.png",
@@ -51,13 +52,31 @@ def test_fast_demo_end_to_end(tmp_path, capsys, monkeypatch):
 def test_demo_epochs_override(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(engine_build, "_build_model", lambda cfg: ToyModel())
     out = tmp_path / "demo"
-    assert run_demo(out, fast=True, epochs=2) == 0
+    assert run_demo(out, fast=True, epochs=2, procs=1) == 0
     assert "4 training steps" in capsys.readouterr().out  # 2 training frames x 2 epochs
     from parta2.engine.config import load_config
 
     assert load_config(out / "run" / "config.yaml").train.epochs == 2
     with pytest.raises(Parta2Error, match="--epochs must be >= 1"):
         run_demo(tmp_path / "other", fast=True, epochs=0)
+
+
+def test_demo_trains_in_two_processes(tmp_path, monkeypatch, capsys):
+    # the parent evaluates and draws with the monkeypatched builder; the spawned training
+    # processes get the same toy model through picklable components
+    monkeypatch.setattr(engine_build, "_build_model", lambda cfg: ToyModel())
+    out = tmp_path / "demo"
+    assert run_demo(out, fast=True, epochs=2, procs=2, components=toy_model_on_real_data()) == 0
+    text = capsys.readouterr().out
+    # 2 training frames x 2 epochs = 4 frames, 2 per step
+    assert re.search(r"2 training steps \(2 processes x \d+ threads?\)", text), text
+    from parta2.engine.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(out / "run" / "checkpoints" / "last.pt")
+    assert ckpt["progress"]["world_size"] == 2 and ckpt["progress"]["step"] == 2
+    assert (out / "eval" / "metrics.json").is_file()
+    with pytest.raises(Parta2Error, match="--procs must be >= 1"):
+        run_demo(tmp_path / "other", fast=True, procs=0)
 
 
 def test_demo_refuses_a_foreign_folder(tmp_path):

@@ -101,8 +101,11 @@ ANCHOR_ONLY = pytest.mark.parametrize("detector", ["anchor"], indirect=True)
 
 @pytest.fixture(scope="module", params=list(CONFIGS))
 def detector(request) -> Detector:
+    # the exported graph computes in float32 (the gather engine): so must its reference (the
+    # demo config asks for bf16 GEMMs where the CPU has them)
     cfg = load_config(CONFIGS[request.param], ["model.roi_head.score_threshold=0.0",
-                                               "model.proposal.test.score_threshold=0.0"])
+                                               "model.proposal.test.score_threshold=0.0",
+                                               "model.sparse_gemm=float32"])
     torch.manual_seed(0)
     model = build_parta2(cfg.model, cfg.class_names).eval()
     det = Detector(model, cfg)
