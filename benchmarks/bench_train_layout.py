@@ -34,7 +34,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import parta2  # noqa: E402,F401  (before torch: the OpenMP policy of the parta2 command)
+from parta2.machine import apply_openmp_policy, cpu_flags, cpu_name  # noqa: E402
+
+apply_openmp_policy()  # before torch starts OpenMP: what the parta2 command runs with
+
 import torch  # noqa: E402
 
 from parta2.data.database import build_database  # noqa: E402
@@ -42,7 +45,6 @@ from parta2.data.synthetic import generate_dataset  # noqa: E402
 from parta2.engine.config import load_config  # noqa: E402
 from parta2.engine.launch import train_processes  # noqa: E402
 from parta2.engine.train import train  # noqa: E402
-from parta2.machine import cpu_flags, cpu_name  # noqa: E402
 
 CONFIG = ROOT / "configs" / "parta2_car_synth_demo.yaml"
 

@@ -7,8 +7,11 @@
 #     with 2 or more cores (parta2/engine/launch.py), so its 3 epochs are 360 steps of 2
 #     frames (`parta2 train` in one process: 720 steps of 1);
 #   - bf16 GEMM operands (float32 sums) in the sparse convolutions where the CPU has native
-#     bf16 (model.sparse_gemm: auto; float32 elsewhere): on one thread the training step is
-#     about a quarter shorter (benchmarks/RESULTS.md);
+#     bf16 (model.sparse_gemm: auto; float32 elsewhere): in two 1-thread processes 0.84 s per
+#     frame against 1.26 in float32 (and 1.85 for one 2-thread float32 process; AMD Zen 5,
+#     benchmarks/bench_train_layout.py). It learnt less per frame in two paired runs (Car 3D
+#     AP 41.8 vs 48.9 and 39.1 vs 49.8): `parta2 demo --sparse-gemm float32` buys that back
+#     in 1.5x the training time, past the 15 minutes (docs/synthetic-data.md);
 #   - 64 training RoIs per frame (of 256 proposals), shared FC 256 x 3 (OpenPCDet's
 #     PartA2 width; DESIGN.md's 512 x 3 doubles the largest weight matrix);
 #   - two jittered copies of every GT box as extra stage-II training RoIs (so stage II learns
@@ -36,7 +39,7 @@
 #   (AMD Zen 2), 30.8 and 42.3 (AMD Zen 5, seeds 0 and 1), and 60.9 / 66.7 with
 #   train.epochs=6 (`parta2 demo --epochs 6`, twice the time; docs/synthetic-data.md); with
 #   retro-reflectors on the cars 41.7 (one process), then in 2 processes 41.8 with bf16
-#   GEMMs (the demo: 11.0 minutes) and 48.9 in float32 (Zen 5, seed 0, one run each).
+#   GEMMs (the demo: 11.0 minutes) and 48.9 in float32 (17.4 minutes; Zen 5, seed 0).
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
 #   features, docs/model-stage-two.md, but the whole demo with it gave 22.9 vs 25.9 with the
 #   old recipe: within the run-to-run spread, so the paper's head stays here.)

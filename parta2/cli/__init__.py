@@ -203,7 +203,8 @@ def cmd_export(args) -> int:
 
 def cmd_demo(args) -> int:
     demo_main = _need("parta2.engine.demo", "run_demo")
-    return demo_main(Path(args.out), fast=args.fast, epochs=args.epochs, procs=args.procs)
+    return demo_main(Path(args.out), fast=args.fast, epochs=args.epochs, procs=args.procs,
+                     sparse_gemm=args.sparse_gemm)
 
 
 # --------------------------------------------------------------------------- parser
@@ -403,6 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="training processes, each with a share of the cores (default: 2 on a "
                         "CPU with 2 or more cores, 1 with CUDA); each step sees one frame "
                         "per process")
+    s.add_argument("--sparse-gemm", choices=SPARSE_GEMM_CHOICES, default=None,
+                   help="GEMM precision of the sparse convolutions (default the demo config's "
+                        "auto: bfloat16 where the CPU has native bf16; float32 learnt more per "
+                        "frame and took 1.5x the time: docs/synthetic-data.md)")
     s.set_defaults(func=cmd_demo)
     for s in sub.choices.values():  # also after the command: parta2 detect ... --debug
         s.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,

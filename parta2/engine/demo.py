@@ -122,7 +122,8 @@ def default_processes() -> int:
 
 
 def run_demo(out: Path, fast: bool = False, epochs: int | None = None,
-             procs: int | None = None, components: Components | None = None) -> int:
+             procs: int | None = None, sparse_gemm: str | None = None,
+             components: Components | None = None) -> int:
     """Synthesise, train, evaluate and draw (see the module doc); returns 0.
 
     ``epochs``: training epochs instead of the plan's (the cosine schedule follows the new
@@ -132,7 +133,10 @@ def run_demo(out: Path, fast: bool = False, epochs: int | None = None,
 
     ``procs``: training processes (default :func:`default_processes`), each with an equal
     share of the cores; every step then sees ``procs`` frames, so the same epochs take
-    ``procs`` times fewer steps. ``components``: the model and data builders (tests)."""
+    ``procs`` times fewer steps. ``sparse_gemm``: the sparse convolutions' GEMM precision
+    instead of the config's ``auto`` (``float32`` learnt more per frame in two paired runs
+    and took 1.5x the time: docs/synthetic-data.md). ``components``: the model and data
+    builders (tests)."""
     plan = FAST if fast else FULL
     procs = default_processes() if procs is None else procs
     if procs < 1:
@@ -141,6 +145,8 @@ def run_demo(out: Path, fast: bool = False, epochs: int | None = None,
         if epochs < 1:
             raise Parta2Error(f"demo: --epochs must be >= 1, got {epochs}")
         plan = replace(plan, overrides=[*plan.overrides, f"train.epochs={epochs}"])
+    if sparse_gemm is not None:
+        plan = replace(plan, overrides=[*plan.overrides, f"model.sparse_gemm={sparse_gemm}"])
     out = Path(out)
     t0 = time.perf_counter()
     _prepare_out(out)

@@ -9,9 +9,10 @@
 
 Why processes on one CPU: a training step is many small ops (rulebooks, gathers, scatters,
 index ops) that gain little from a second thread, while two 1-thread processes each run
-their own frame. Measured on a 2-core AMD EPYC Zen 5 with the demo config: two 1-thread
-processes took 1.25 s per frame against 1.66 s for one 2-thread process, and learnt as much
-per frame (Car 3D AP 61.6 after 720 steps of 2 frames against 61.1 after 1440 steps of 1;
+their own frame. Measured on a 2-core AMD EPYC Zen 5 with the demo config
+(benchmarks/bench_train_layout.py): two 1-thread processes took 1.26 s per frame against
+1.85 s for one 2-thread process (0.84 against 1.91 with bf16 GEMMs), and learnt as much per
+frame (Car 3D AP 61.6 after 720 steps of 2 frames against 61.1 after 1440 steps of 1;
 docs/synthetic-data.md). Each step sees ``nprocs`` frames (``train.batch_size`` per
 process), so a run has ``nprocs`` times fewer steps over the same epochs.
 

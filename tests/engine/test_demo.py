@@ -14,7 +14,7 @@ import pytest
 from engine_toy import ToyModel, toy_model_on_real_data
 
 import parta2.engine.build as engine_build
-from parta2.engine.demo import run_demo
+from parta2.engine.demo import FAST, _config_path, run_demo
 from parta2.errors import Parta2Error
 
 
@@ -35,7 +35,6 @@ def test_fast_demo_end_to_end(tmp_path, capsys, monkeypatch):
     from parta2.data.kitti import read_calib, read_label
     from parta2.data.kitti.frame import objects_to_lidar_boxes
     from parta2.engine.config import load_config
-    from parta2.engine.demo import FAST, _config_path
 
     pcr = load_config(_config_path(FAST.config)).data.point_cloud_range
     seen = 0
@@ -49,14 +48,16 @@ def test_fast_demo_end_to_end(tmp_path, capsys, monkeypatch):
     assert seen > 0
 
 
-def test_demo_epochs_override(tmp_path, monkeypatch, capsys):
+def test_demo_epochs_and_precision_override(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(engine_build, "_build_model", lambda cfg: ToyModel())
     out = tmp_path / "demo"
-    assert run_demo(out, fast=True, epochs=2, procs=1) == 0
+    assert run_demo(out, fast=True, epochs=2, procs=1, sparse_gemm="float32") == 0
     assert "4 training steps" in capsys.readouterr().out  # 2 training frames x 2 epochs
     from parta2.engine.config import load_config
 
-    assert load_config(out / "run" / "config.yaml").train.epochs == 2
+    saved = load_config(out / "run" / "config.yaml")
+    assert saved.train.epochs == 2 and saved.model.sparse_gemm == "float32"
+    assert load_config(_config_path(FAST.config)).model.sparse_gemm == "auto"  # the default
     with pytest.raises(Parta2Error, match="--epochs must be >= 1"):
         run_demo(tmp_path / "other", fast=True, epochs=0)
 
