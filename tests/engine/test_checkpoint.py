@@ -89,6 +89,19 @@ def test_failed_write_keeps_the_old_file(ckpt):
     assert [p.name for p in path.parent.iterdir()] == [path.name]  # no temp file left
 
 
+def test_a_checkpoint_gets_the_mode_open_would_give_it(tmp_path):
+    import os
+    import stat
+
+    old = os.umask(0o027)
+    try:
+        atomic_save({"a": torch.zeros(3)}, tmp_path / "last.pt")
+    finally:
+        os.umask(old)
+    # not mkstemp's 0600: the group may read a checkpoint in a shared run folder
+    assert stat.S_IMODE((tmp_path / "last.pt").stat().st_mode) == 0o640
+
+
 def test_rng_state_round_trip():
     import random
 
