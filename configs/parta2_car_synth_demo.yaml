@@ -6,8 +6,9 @@
 #   - batch 1 per training process: `parta2 demo` trains in 2 processes of 1 thread on a CPU
 #     with 2 or more cores (parta2/engine/launch.py), so its 3 epochs are 360 steps of 2
 #     frames (`parta2 train` in one process: 720 steps of 1);
-#   - bf16 GEMM operands (float32 sums) in the sparse convolutions where the CPU has native
-#     bf16 (model.sparse_gemm: auto; float32 elsewhere): in two 1-thread processes 0.84 s per
+#   - `parta2 demo` adds model.sparse_gemm=auto (parta2/engine/demo.py; `parta2 train` with
+#     this config keeps float32): bf16 GEMM operands (float32 sums) in the sparse
+#     convolutions where the CPU has native bf16: in two 1-thread processes 0.84 s per
 #     frame against 1.26 in float32 (and 1.85 for one 2-thread float32 process; AMD Zen 5,
 #     benchmarks/bench_train_layout.py). It learnt less per frame in two paired runs (Car 3D
 #     AP 41.8 vs 48.9 and 39.1 vs 49.8): `parta2 demo --sparse-gemm float32` buys that back
@@ -63,7 +64,6 @@ model:
   variant: anchor
   stage_one_only: false
   use_part_supervision: true
-  sparse_gemm: auto                    # bf16 GEMMs where the CPU has native bf16 (see the top)
   backbone:
     input_channels: 4                  # mean x, y, z + intensity (OpenPCDet; the paper: x, y, z)
     encoder_channels: [16, 32, 64, 64]

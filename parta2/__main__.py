@@ -4,5 +4,5 @@ import sys
 
 from parta2.cli import main
 
-if __name__ == "__main__":  # not when spawn imports it as __mp_main__ (engine.launch)
+if __name__ == "__main__":  # not when imported (e.g. by a spawned child given this file)
     sys.exit(main())

@@ -405,9 +405,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "CPU with 2 or more cores, 1 with CUDA); each step sees one frame "
                         "per process")
     s.add_argument("--sparse-gemm", choices=SPARSE_GEMM_CHOICES, default=None,
-                   help="GEMM precision of the sparse convolutions (default the demo config's "
-                        "auto: bfloat16 where the CPU has native bf16; float32 learnt more per "
-                        "frame and took 1.5x the time: docs/synthetic-data.md)")
+                   help="GEMM precision of the sparse convolutions (default auto: bfloat16 "
+                        "where the CPU has native bf16; float32 learnt more per frame in two "
+                        "paired runs and took 1.5x the training time: docs/synthetic-data.md)")
     s.set_defaults(func=cmd_demo)
     for s in sub.choices.values():  # also after the command: parta2 detect ... --debug
         s.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,

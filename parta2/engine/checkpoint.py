@@ -109,7 +109,14 @@ def _fsync_dir(folder: Path) -> None:
 
 
 def _new_file_mode() -> int:
-    """The mode ``open()`` gives a new file: 0o666 less the process umask."""
+    """The mode ``open()`` gives a new file: 0o666 less the process umask (read from
+    /proc where it can be: setting it to read it would change it for every thread)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
     mask = os.umask(0o022)
     os.umask(mask)
     return 0o666 & ~mask

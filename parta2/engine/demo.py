@@ -29,6 +29,8 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import torch
+
 from parta2.data.database import build_database
 from parta2.data.kitti import read_split
 from parta2.data.synthetic import generate_dataset
@@ -64,9 +66,13 @@ class DemoPlan:
 # during training (the demo evaluates last.pt once, afterwards). FULL: 240 training frames x
 # 3 epochs = 720 frames, in 360 steps of 2 frames with the default 2 processes; FAST: a
 # smoke test.
-FULL = DemoPlan(frames=270, val_fraction=1 / 9, config="parta2_car_synth_demo.yaml")
+#: the demo's own GEMM precision (the config keeps float32 for `parta2 train`, where one
+#: 2-thread process gains nothing from bf16): bf16 where the CPU has native bf16
+DEMO_SPARSE_GEMM = "model.sparse_gemm=auto"
+FULL = DemoPlan(frames=270, val_fraction=1 / 9, config="parta2_car_synth_demo.yaml",
+                overrides=[DEMO_SPARSE_GEMM])
 FAST = DemoPlan(frames=4, val_fraction=0.5, config="parta2_car_synth_demo.yaml",
-                overrides=["train.epochs=1", "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]",
+                overrides=[DEMO_SPARSE_GEMM, "train.epochs=1", "data.point_cloud_range=[0,-10.24,-3,20.48,10.24,1]",
                            "data.max_voxels_train=2000", "data.max_voxels_test=6000",
                            "model.proposal.train.post_max=64", "model.roi_head.roi_per_image=16",
                            "model.proposal.test.post_max=16", "train.precise_bn_batches=2"],
@@ -114,8 +120,6 @@ def _pictures(out: Path, checkpoint: Path, data: Path, plan: DemoPlan) -> list[P
 def default_processes() -> int:
     """Training processes of the demo: 2 on a CPU with 2 or more cores (two 1-thread
     processes beat one 2-thread process: ``parta2.engine.launch``), else 1; 1 with CUDA."""
-    import torch
-
     if torch.cuda.is_available():
         return 1
     return min(2, usable_cores())
@@ -134,13 +138,16 @@ def run_demo(out: Path, fast: bool = False, epochs: int | None = None,
     ``procs``: training processes (default :func:`default_processes`), each with an equal
     share of the cores; every step then sees ``procs`` frames, so the same epochs take
     ``procs`` times fewer steps. ``sparse_gemm``: the sparse convolutions' GEMM precision
-    instead of the config's ``auto`` (``float32`` learnt more per frame in two paired runs
-    and took 1.5x the time: docs/synthetic-data.md). ``components``: the model and data
+    instead of the demo's ``auto`` (``float32`` learnt more per frame in two paired runs and
+    took 1.5x the training time in benchmarks/bench_train_layout.py: docs/synthetic-data.md). ``components``: the model and data
     builders (tests)."""
     plan = FAST if fast else FULL
     procs = default_processes() if procs is None else procs
     if procs < 1:
         raise Parta2Error(f"demo: --procs must be >= 1, got {procs}")
+    if procs > 1 and torch.cuda.is_available():
+        raise Parta2Error("demo: --procs > 1 trains on the CPU; with CUDA use --procs 1 "
+                          "(or torchrun for several GPUs)")
     if epochs is not None:
         if epochs < 1:
             raise Parta2Error(f"demo: --epochs must be >= 1, got {epochs}")

@@ -17,11 +17,13 @@ docs/synthetic-data.md). Each step sees ``nprocs`` frames (``train.batch_size`` 
 process), so a run has ``nprocs`` times fewer steps over the same epochs.
 
 Errors: a :class:`parta2.errors.Parta2Error` (or ``KeyboardInterrupt``) raised in a child
-is raised again here, as it was; any other failure of a child becomes a ``Parta2Error``
-that names the rank and carries its traceback text. Ctrl-C reaches every child (the
-terminal signals the whole process group); each stops after the current step as
-``parta2 train`` does (the stop is agreed over processes, rank 0 writes ``last.pt``), and
-this process waits for them instead of dying first.
+is raised again here, as it was, with the child's traceback as a note; any other failure of
+a child becomes a ``Parta2Error`` that names the first rank to fail and carries its
+traceback text. Ctrl-C: the children run in their own process groups, and this process
+passes each SIGINT it gets (a terminal's Ctrl-C, a notebook's interrupt) on to them; the
+first makes every child stop after the current step as ``parta2 train`` does (the stop is
+agreed over processes, rank 0 writes ``last.pt``) and this returns its result, a second
+aborts them.
 """
 
 from __future__ import annotations
@@ -31,9 +33,12 @@ import os
 import pickle
 import signal
 import tempfile
+import threading
 import time
 import traceback
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.distributed as dist
@@ -55,49 +60,78 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+@dataclass
+class _Outcome:
+    """What a training process leaves for the parent: rank 0's result, or a rank's error
+    (``error`` None when the exception would not pickle; ``trace`` then carries it)."""
+
+    result: TrainResult | None = None
+    error: BaseException | None = None
+    trace: str = ""
+    failed_at: float = 0.0
+
+    @property
+    def failed(self) -> bool:
+        return bool(self.trace)
+
+
+def _portable(exc: BaseException) -> BaseException | None:
+    """``exc`` if it survives a pickle round trip, else None."""
+    try:
+        pickle.loads(pickle.dumps(exc))
+    except Exception:  # noqa: BLE001 - any failure means: send its text instead
+        return None
+    return exc
+
+
+def _write_outcome(folder: Path, rank: int, outcome: _Outcome) -> None:
+    """Atomically (a peer's failure may SIGTERM this process while it writes)."""
+    tmp = folder / f"rank{rank}.pkl.tmp"
+    with open(tmp, "wb") as f:
+        pickle.dump(outcome, f)
+    os.replace(tmp, folder / f"rank{rank}.pkl")
+
+
 def _worker(rank: int, nprocs: int, threads: int, folder: str, cfg: Config, data_root: str,
             run_dir: str, components: Components | None, progress: bool,
             max_steps: int | None) -> None:
     """One training process: join the group, train, leave rank 0's result (or this rank's
     error) in ``folder`` as a pickle."""
+    # its own process group: a terminal's Ctrl-C reaches the parent only, which forwards it
+    # once (else a child would see it twice, which aborts)
+    os.setpgrp()
     torch.set_num_threads(threads)
     os.environ["LOCAL_RANK"] = str(rank)
-    outcome: tuple[str, object]
-    dist.init_process_group(
-        "gloo", init_method=f"file://{Path(folder) / 'rendezvous'}", rank=rank,
-        world_size=nprocs, timeout=datetime.timedelta(minutes=cfg.train.dist_timeout_min))
+    outcome: _Outcome | None = None
     try:
+        dist.init_process_group(
+            "gloo", init_method=f"file://{Path(folder) / 'rendezvous'}", rank=rank,
+            world_size=nprocs, timeout=datetime.timedelta(minutes=cfg.train.dist_timeout_min))
         result = train(cfg, data_root, run_dir, device="cpu", components=components,
                        max_steps=max_steps, progress=progress and rank == 0)
-        outcome = ("result", result)
+        outcome = _Outcome(result=result)
     except BaseException as exc:  # noqa: BLE001 - handed to the parent, then re-raised
-        try:
-            pickle.dumps(exc)
-            outcome = ("error", exc)
-        except Exception:  # an exception that does not pickle: its text
-            outcome = ("error", Parta2Error(f"training process {rank} failed: {exc!r}"))
-        outcome = (*outcome, traceback.format_exc(), time.time())
+        outcome = _Outcome(error=_portable(exc), trace=traceback.format_exc(),
+                           failed_at=time.time())
         raise
     finally:
-        if rank == 0 or outcome[0] == "error":
-            with open(Path(folder) / f"rank{rank}.pkl", "wb") as f:
-                pickle.dump(outcome, f)
+        if outcome is not None and (rank == 0 or outcome.failed):
+            _write_outcome(Path(folder), rank, outcome)
         if dist.is_initialized():
             dist.destroy_process_group()
 
 
-def _wait_for_children(signum, frame) -> None:
-    """This process's SIGINT handler while its children train (a Python handler, not
-    ``SIG_IGN``, which spawned children would inherit)."""
-
-
-def _read_outcomes(folder: Path, nprocs: int) -> dict[int, tuple]:
-    out = {}
+def _read_outcomes(folder: Path, nprocs: int) -> dict[int, _Outcome]:
+    """The outcome files the children wrote, by rank (one cut short is left out)."""
+    out: dict[int, _Outcome] = {}
     for rank in range(nprocs):
         path = folder / f"rank{rank}.pkl"
         if path.is_file():
-            with open(path, "rb") as f:
-                out[rank] = pickle.load(f)
+            try:
+                with open(path, "rb") as f:
+                    out[rank] = pickle.load(f)
+            except (EOFError, pickle.UnpicklingError):
+                pass
     return out
 
 
@@ -118,30 +152,39 @@ def train_processes(cfg: Config, data_root: str | Path, run_dir: str | Path, *, 
         folder = Path(tmp)
         args = (nprocs, threads, str(folder), cfg, str(data_root), str(run_dir), components,
                 progress, max_steps)
-        # the children get Ctrl-C from the terminal and stop after their step; this process
-        # only waits for them (a child's KeyboardInterrupt, after a second Ctrl-C, comes back
-        # through its outcome)
-        old = signal.signal(signal.SIGINT, _wait_for_children)
+        context = mp.start_processes(_worker, args=args, nprocs=nprocs, join=False,
+                                     start_method="spawn")
+
+        def forward_sigint(signum: int, frame: Any) -> None:
+            # the children run in their own process groups: pass Ctrl-C on (the first
+            # stops them after their step, a second aborts them, as in `parta2 train`)
+            for proc in context.processes:
+                if proc.is_alive() and proc.pid is not None:
+                    os.kill(proc.pid, signal.SIGINT)
+
+        main_thread = threading.current_thread() is threading.main_thread()
+        old = signal.signal(signal.SIGINT, forward_sigint) if main_thread else None
+        failure: Exception | None = None
         try:
-            context = mp.start_processes(_worker, args=args, nprocs=nprocs, join=False,
-                                         start_method="spawn")
-            failure: Exception | None = None
-            try:
-                while not context.join():
-                    pass
-            except Exception as exc:  # ProcessRaisedException / ProcessExitedException
-                failure = exc
+            while not context.join():
+                pass
+        except Exception as exc:  # ProcessRaisedException / ProcessExitedException
+            failure = exc
         finally:
-            signal.signal(signal.SIGINT, old)
+            if main_thread:
+                signal.signal(signal.SIGINT, old)
         outcomes = _read_outcomes(folder, nprocs)
-        errors = {r: o for r, o in outcomes.items() if o[0] == "error"}
+        errors = {r: o for r, o in outcomes.items() if o.failed}
         if errors:
             # the first rank to fail is the cause; the others mostly fail on its absence
-            rank = min(errors, key=lambda r: errors[r][3])
-            exc = errors[rank][1]
+            rank = min(errors, key=lambda r: errors[r].failed_at)
+            exc = errors[rank].error
             if isinstance(exc, (Parta2Error, KeyboardInterrupt)):
+                exc.add_note(f"in training process {rank} of {nprocs}:\n{errors[rank].trace}")
                 raise exc
-            raise Parta2Error(f"training process {rank} of {nprocs} failed:\n{errors[rank][2]}")
-        if failure is not None or 0 not in outcomes:
-            raise Parta2Error(f"training processes failed: {failure}")
-        return outcomes[0][1]
+            raise Parta2Error(f"training process {rank} of {nprocs} failed:\n"
+                              f"{errors[rank].trace}")
+        if failure is not None or 0 not in outcomes or outcomes[0].result is None:
+            raise Parta2Error("training processes failed without a message: "
+                              f"{failure or 'rank 0 left no result'}")
+        return outcomes[0].result

@@ -157,6 +157,15 @@ def _toy_loader(dataset, cfg, batch_size, num_workers, sampler=None, drop: bool 
                       persistent_workers=num_workers > 0)
 
 
+def fail_on_rank_one(cfg) -> ToyModel:
+    """A ``build_model`` that fails in the process of ``LOCAL_RANK`` 1 only (launch tests)."""
+    import os
+
+    if os.environ.get("LOCAL_RANK") == "1":
+        raise RuntimeError("rank one cannot build its model")
+    return ToyModel()
+
+
 def toy_model_on_real_data(nan_after: int | None = None) -> Components:
     """The toy model with parta2's KittiDataset and DataLoader (real frames, real collate).
     Picklable (module-level functions), so spawned training processes can take it."""

@@ -57,7 +57,10 @@ def test_demo_epochs_and_precision_override(tmp_path, monkeypatch, capsys):
 
     saved = load_config(out / "run" / "config.yaml")
     assert saved.train.epochs == 2 and saved.model.sparse_gemm == "float32"
-    assert load_config(_config_path(FAST.config)).model.sparse_gemm == "auto"  # the default
+    # the demo's own default, over the config's float32
+    assert load_config(_config_path(FAST.config)).model.sparse_gemm == "float32"
+    assert run_demo(tmp_path / "auto", fast=True, epochs=1, procs=1) == 0
+    assert load_config(tmp_path / "auto" / "run" / "config.yaml").model.sparse_gemm == "auto"
     with pytest.raises(Parta2Error, match="--epochs must be >= 1"):
         run_demo(tmp_path / "other", fast=True, epochs=0)
 

@@ -11,12 +11,12 @@ import os
 
 import pytest
 import torch
-from engine_toy import ToyModel, toy_components, toy_config
+from engine_toy import ToyModel, fail_on_rank_one, toy_components, toy_config
 
 from parta2.engine.build import Components
 from parta2.engine.checkpoint import load_checkpoint
 from parta2.engine.launch import train_processes, usable_cores
-from parta2.engine.train import train
+from parta2.engine.train import seed_everything, train
 from parta2.errors import Parta2Error
 
 STEPS = 2
@@ -37,7 +37,8 @@ def test_two_processes_end_where_one_with_double_batch_does(tmp_path):
     assert a["progress"]["world_size"] == 2
     for k in a["model"]:
         torch.testing.assert_close(a["model"][k], b["model"][k], rtol=1e-5, atol=1e-6)
-    assert any(not torch.equal(v, a["model"][k])
+    seed_everything(0)  # the initial weights every rank started from
+    assert all(not torch.equal(v, a["model"][k])
                for k, v in ToyModel(dropout=0.0).state_dict().items())
 
 
@@ -58,21 +59,39 @@ def test_a_user_error_in_the_children_comes_back_as_it_was(tmp_path):
     assert "training process" not in str(info.value)  # the child's own message, unwrapped
 
 
-def _fail_on_rank_one(cfg):
-    if os.environ.get("LOCAL_RANK") == "1":
-        raise RuntimeError("rank one cannot build its model")
-    return ToyModel()
-
-
 def test_a_bug_in_one_child_names_its_rank_and_traceback(tmp_path):
     base = toy_components()
-    components = Components(_fail_on_rank_one, base.build_dataset, base.make_loader)
+    components = Components(fail_on_rank_one, base.build_dataset, base.make_loader)
     with pytest.raises(Parta2Error, match=r"training process 1 of 2 failed") as info:
         train_processes(toy_config(), tmp_path, tmp_path / "run", nprocs=2,
                         components=components, max_steps=1, progress=False)
     assert "rank one cannot build its model" in str(info.value)
-    assert "_fail_on_rank_one" in str(info.value)  # the traceback
+    assert "fail_on_rank_one" in str(info.value)  # the traceback
 
 
 def test_usable_cores_counts_this_process_affinity():
     assert 1 <= usable_cores() <= (os.cpu_count() or 1)
+
+
+def test_ctrl_c_in_the_caller_stops_the_children_after_their_step(tmp_path):
+    import signal
+    import threading
+    import time
+
+    run = tmp_path / "run"
+
+    def interrupt_once_training() -> None:  # as a terminal's Ctrl-C or a notebook's interrupt
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            log = run / "metrics.jsonl"
+            if log.is_file() and log.read_text().strip():
+                break
+            time.sleep(0.1)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=interrupt_once_training, daemon=True).start()
+    result = train_processes(toy_config(["train.epochs=20", "train.batch_size=1"]), tmp_path,
+                             run, nprocs=2, components=toy_components(sleep=0.3),
+                             progress=False)
+    assert not result.finished and 1 <= result.step < 120  # 20 epochs x 6 steps
+    assert load_checkpoint(result.last_checkpoint)["progress"]["step"] == result.step
