@@ -180,7 +180,7 @@ ROWS = [
     Row("weight decay", "—", SILENT, "train.weight_decay", why="OpenPCDet's 0.01"),
     Row("learning rate, schedule", "sec:imp_v2, training / inference", (0.001, "cosine"),
         lambda c: (c.train.lr, c.train.schedule),
-        demo="0.003 with a 20-step warm-up: 720 steps"),
+        demo="0.003 with a 20-step warm-up: 360 steps of 2 frames"),
     Row("batch size, epochs", "sec:imp_v2, training / inference", (6, 50),
         lambda c: (c.train.batch_size, c.train.epochs), demo="batch 1, 3 epochs: CPU budget"),
     Row("augmentation (flip, rotation, scaling, GT sampling)", "sec:imp_v2, training / inference",
