@@ -192,7 +192,8 @@ def run_demo(out: Path, fast: bool = False, epochs: int | None = None,
     lines = summary_lines(metrics) + [
         "",
         f"parta2 demo{' --fast' if fast else ''}: {plan.frames} synthetic frames, "
-        f"{result.step} training steps ({how}), {total / 60:.1f} min "
+        f"{result.step} training step{'' if result.step == 1 else 's'} ({how}), "
+        f"{total / 60:.1f} min "
         f"(data {t_data:.0f} s, training {t_train:.0f} s)",
         "Car 3D AP (R40, moderate) on the synthetic val split: "
         + (f"{ap:.2f}" if ap is not None else "n/a"),
