@@ -45,6 +45,7 @@ from parta2.data.synthetic import generate_dataset  # noqa: E402
 from parta2.engine.config import load_config  # noqa: E402
 from parta2.engine.launch import train_processes  # noqa: E402
 from parta2.engine.train import train  # noqa: E402
+from parta2.sparse.backend import GEMM_PRECISIONS  # noqa: E402
 
 CONFIG = ROOT / "configs" / "parta2_car_synth_demo.yaml"
 
@@ -91,7 +92,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--frames", type=int, default=44)
     p.add_argument("--layouts", nargs="+", default=["1x2", "2x1"])
     p.add_argument("--gemm", nargs="+", default=["float32", "bfloat16"],
-                   choices=["float32", "bfloat16", "auto"])
+                   choices=GEMM_PRECISIONS)
     p.add_argument("--data", type=Path, default=None)
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)

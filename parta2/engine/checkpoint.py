@@ -58,8 +58,9 @@ import os
 import random
 import tempfile
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import torch
@@ -72,6 +73,8 @@ __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
     "atomic_save",
+    "atomic_write",
+    "new_file_mode",
     "save_checkpoint",
     "save_weights",
     "export_weights",
@@ -108,7 +111,7 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _new_file_mode() -> int:
+def new_file_mode() -> int:
     """The mode ``open()`` gives a new file: 0o666 less the process umask (read from
     /proc where it can be: setting it to read it would change it for every thread)."""
     try:
@@ -122,7 +125,7 @@ def _new_file_mode() -> int:
     return 0o666 & ~mask
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], Any]) -> None:
     """Run ``write(fileobj)`` into a temp file beside ``path``, fsync, rename over ``path``.
     The file gets the mode a plain ``open()`` would give it (mkstemp's 0600 would make every
     checkpoint private to its writer, also in a shared run folder)."""
@@ -134,7 +137,7 @@ def _atomic_write(path: Path, write) -> None:
             write(f)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, _new_file_mode())
+        os.chmod(tmp, new_file_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -145,7 +148,7 @@ def _atomic_write(path: Path, write) -> None:
 
 def atomic_save(obj: Any, path: str | Path) -> None:
     """``torch.save(obj, path)``, atomically (temp file + fsync + rename + dir fsync)."""
-    _atomic_write(Path(path), lambda f: torch.save(obj, f))
+    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 # --------------------------------------------------------------------------- RNG

@@ -45,6 +45,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from parta2.engine.build import Components
+from parta2.engine.checkpoint import atomic_write
 from parta2.engine.config import Config
 from parta2.engine.train import TrainResult, train
 from parta2.errors import Parta2Error
@@ -84,14 +85,6 @@ def _portable(exc: BaseException) -> BaseException | None:
     return exc
 
 
-def _write_outcome(folder: Path, rank: int, outcome: _Outcome) -> None:
-    """Atomically (a peer's failure may SIGTERM this process while it writes)."""
-    tmp = folder / f"rank{rank}.pkl.tmp"
-    with open(tmp, "wb") as f:
-        pickle.dump(outcome, f)
-    os.replace(tmp, folder / f"rank{rank}.pkl")
-
-
 def _worker(rank: int, nprocs: int, threads: int, folder: str, cfg: Config, data_root: str,
             run_dir: str, components: Components | None, progress: bool,
             max_steps: int | None) -> None:
@@ -116,7 +109,8 @@ def _worker(rank: int, nprocs: int, threads: int, folder: str, cfg: Config, data
         raise
     finally:
         if outcome is not None and (rank == 0 or outcome.failed):
-            _write_outcome(Path(folder), rank, outcome)
+            # atomically: a peer's failure may SIGTERM this process while it writes
+            atomic_write(Path(folder) / f"rank{rank}.pkl", lambda f: pickle.dump(outcome, f))
         if dist.is_initialized():
             dist.destroy_process_group()
 

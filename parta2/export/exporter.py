@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from parta2.engine.checkpoint import new_file_mode
 from parta2.engine.config import Config, config_to_dict
 from parta2.export.graph import DetectorGraph
 
@@ -83,7 +84,7 @@ def export_detector(model: nn.Module, cfg: Config, fmt: str, out: str | Path,
             torch.export.save(ep, tmp, extra_files={METADATA_KEY: meta})
         else:
             _save_onnx(ep, example, tmp, meta)
-        os.chmod(tmp, 0o644)  # mkstemp's 0600 would make a shared model file private
+        os.chmod(tmp, new_file_mode())  # mkstemp's 0600 would make a shared model file private
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):
