@@ -76,6 +76,12 @@ class TrainConfig:
             ``GradScaler``); ignored on CPU.
         cpu_bf16: on CPU, ``torch.autocast("cpu", bfloat16)``; off by default
             (see benchmarks/RESULTS.md for whether it helps).
+        adaptive_threads: on CPU, run each step on the intra-op threads the other
+            processes (dataloader workers included) leave free
+            (:class:`parta2.engine.threads.ThreadGovernor`; ``PARTA2_ADAPTIVE_THREADS=0``
+            switches it off everywhere). Off: every step on the threads the run started
+            with, which a run that must repeat bitwise needs (torch's dense convolutions
+            round differently on another thread count).
         sync_bn: with several CUDA processes, convert BatchNorm layers to
             ``torch.nn.SyncBatchNorm`` (torch supports it on CUDA only; ignored on
             CPU with a note in log.txt).
@@ -125,6 +131,7 @@ class TrainConfig:
     deterministic: bool = False
     amp: bool = True
     cpu_bf16: bool = False
+    adaptive_threads: bool = True
     sync_bn: bool = False
     precise_bn_batches: int = 24
     find_unused_parameters: bool = False

@@ -49,6 +49,7 @@ from tqdm import tqdm
 from parta2.data.custom import LidarLabels, write_lidar_label
 from parta2.data.kitti.frame import detections_to_kitti
 from parta2.engine.build import default_components, model_from_checkpoint
+from parta2.engine.threads import ThreadGovernor
 from parta2.errors import ConfigError, DataFormatError
 from parta2.eval.recall import PartErrorAccumulator, RecallAccumulator
 from parta2.structures import Detections
@@ -167,11 +168,13 @@ def evaluate_model(
     n_frames, seconds = 0, 0.0
     bar = tqdm(total=len(dataset), desc="evaluate", disable=not progress, dynamic_ncols=True,
                unit="frame", leave=False)
+    governor = ThreadGovernor(enabled=None if device.type == "cpu" else False)
     for batch in loader:
         if batch is None:
             continue
         t0 = time.perf_counter()
-        dets = model(batch.to(device))
+        with governor.applied():  # the cores the other processes leave free (CPU)
+            dets = model(batch.to(device))
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         seconds += time.perf_counter() - t0

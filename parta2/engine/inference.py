@@ -28,6 +28,7 @@ from torch import nn
 
 from parta2.engine.build import model_from_checkpoint
 from parta2.engine.config import Config
+from parta2.engine.threads import ThreadGovernor
 from parta2.structures import Detections, Frame
 
 __all__ = ["Detector", "DetectWarning", "detections_to_json"]
@@ -45,6 +46,7 @@ class Detector:
         self.model = model.eval()
         self.cfg = cfg
         self.device = device if device is not None else next(model.parameters()).device
+        self._governor: ThreadGovernor | None = None  # made at the first CPU frame
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str | torch.device | None = None,
@@ -161,7 +163,12 @@ class Detector:
         from parta2.data.pipeline import collate
 
         batch = collate([frame], self.cfg.data, training=False)
-        return self.model(batch.to(self.device))[0].to("cpu")
+        if self.device.type != "cpu":
+            return self.model(batch.to(self.device))[0].to("cpu")
+        if self._governor is None:  # the threads the process has at its first frame
+            self._governor = ThreadGovernor()
+        with self._governor.applied():  # the cores the other processes leave free
+            return self.model(batch)[0]
 
 
 def _empty(names: list[str], frame_id: str) -> Detections:

@@ -83,6 +83,7 @@ from parta2.engine.evaluate import (
 from parta2.engine.precise_bn import bn_layers, update_bn_stats
 from parta2.engine.runlog import RunLock, RunLog, clean_stale_temporaries, format_bytes
 from parta2.engine.sampler import SeededSampler, derive_seed
+from parta2.engine.threads import ThreadGovernor
 from parta2.errors import CheckpointError, ConfigError, Parta2Error
 
 __all__ = [
@@ -645,11 +646,14 @@ class _Trainer:
         self.nonfinite, self.stop_all, self.is_best = 0, False, False
         self.tick, self.tick_step = time.perf_counter(), step
         stopped = False
+        governor = ThreadGovernor(enabled=None if tcfg.adaptive_threads
+                                  and self.device.type == "cpu" else False)
         with self.stop.installed():
             while epoch < tcfg.epochs and not stopped:
                 bar.set_description(f"epoch {epoch + 1}/{tcfg.epochs}")
                 for batch in self._epoch_batches(epoch, batch_in_epoch):
-                    self._train_step(batch, bar, epoch, step + 1)
+                    with governor.applied():  # the cores the other processes leave free
+                        self._train_step(batch, bar, epoch, step + 1)
                     step, batch_in_epoch = step + 1, batch_in_epoch + 1
                     stopped = self.stop_all or (max_steps is not None and step >= max_steps)
                     if batch_in_epoch >= self.steps_per_epoch:
