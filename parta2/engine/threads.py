@@ -5,7 +5,9 @@ core busy (a second run, dataloader workers, a browser): every parallel region w
 its descheduled partner thread. Passive OpenMP waiting (:func:`parta2.machine.
 apply_openmp_policy`) bounds the loss but does not remove it: on an AMD EPYC Zen 5 with one
 busy neighbour process the sparse UNet forward took 718 ms on 2 threads and 546 ms on 1
-(benchmarks/RESULTS.md). Spinning instead of sleeping made it far worse (1262 ms).
+(11-50 % slower on 2 threads in three sittings; forward + backward 9-34 % slower in two and
+20 % faster in one: benchmarks/RESULTS.md). Spinning instead of sleeping made it far worse
+(1262 ms with ``GOMP_SPINCOUNT=10000``).
 
 So the governor measures, between two calls of :meth:`ThreadGovernor.decide` at least
 ``interval`` seconds apart, how many of this process's CPUs the *other* processes used
