@@ -45,7 +45,8 @@ class Detector:
     def __init__(self, model: nn.Module, cfg: Config, device: torch.device | None = None) -> None:
         self.model = model.eval()
         self.cfg = cfg
-        self.device = device if device is not None else next(model.parameters()).device
+        self.device = (torch.device(device) if device is not None
+                       else next(model.parameters()).device)
         self._governor: ThreadGovernor | None = None  # made at the first CPU frame
 
     @classmethod

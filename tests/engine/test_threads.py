@@ -38,8 +38,9 @@ class FakeMachine:
         self.own += own_cores * seconds
         self.busy += (own_cores + other_cores) * seconds
 
-    def governor(self, max_threads: int = 2, **kw) -> ThreadGovernor:
-        return ThreadGovernor(max_threads, enabled=True, busy=lambda: self.busy,
+    def governor(self, max_threads: int = 2, cpus: int | None = None, **kw) -> ThreadGovernor:
+        return ThreadGovernor(max_threads, cpus=cpus or max_threads, enabled=True,
+                              busy=lambda: self.busy,
                               own=lambda: self.own, clock=lambda: self.t,
                               set_threads=self.applied.append, **kw)
 
@@ -79,6 +80,34 @@ def test_more_cores_leave_what_the_others_do_not_use(others, expected):
     assert g.decide() == expected
 
 
+def test_from_an_intermediate_count_it_steps_both_ways():
+    m = FakeMachine()
+    g = m.governor(max_threads=4)
+    m.run(1.0, own_cores=2.0, other_cores=2.0)
+    assert g.decide() == 2
+    m.run(1.0, own_cores=2.0, other_cores=1.0)  # 1 free CPU beside the 2 threads
+    assert g.decide() == 3
+    m.run(1.0, own_cores=3.0, other_cores=1.5)  # within the band around 3 threads: stays
+    assert g.decide() == 3
+    m.run(1.0, own_cores=3.0, other_cores=0.1)
+    assert g.decide() == 4
+
+
+def test_idle_cpus_beyond_its_threads_are_left_to_the_others():
+    """2 threads on 4 CPUs: a neighbour using 2 of them takes nothing from the governor."""
+    m = FakeMachine()
+    g = m.governor(max_threads=2, cpus=4)
+    m.run(1.0, own_cores=2.0, other_cores=2.0)
+    assert g.decide() == 2
+    m.run(1.0, own_cores=2.0, other_cores=2.5)  # within DOWN of a core: stays
+    assert g.decide() == 2
+    m.run(1.0, own_cores=2.0, other_cores=3.0)
+    assert g.decide() == 1
+    m.run(1.0, own_cores=1.0, other_cores=2.5)  # 0.5 of a CPU free beside the thread: stays
+    assert g.decide() == 1
+    m.run(1.0, own_cores=1.0, other_cores=2.0)  # a whole CPU free again
+    assert g.decide() == 2
+
 def test_applied_sets_and_restores_torch_threads(two_threads):
     m = FakeMachine()
     g = ThreadGovernor(2, enabled=True, busy=lambda: m.busy, own=lambda: m.own,
@@ -90,6 +119,18 @@ def test_applied_sets_and_restores_torch_threads(two_threads):
     m.run(1.0, own_cores=1.0, other_cores=0.0)
     with g.applied() as n:
         assert n == 2 and torch.get_num_threads() == 2
+
+
+def test_applied_restores_the_threads_after_an_exception(two_threads):
+    m = FakeMachine()
+    g = ThreadGovernor(2, enabled=True, busy=lambda: m.busy, own=lambda: m.own,
+                       clock=lambda: m.t)
+    m.run(1.0, own_cores=1.0, other_cores=1.0)
+    with pytest.raises(KeyboardInterrupt):
+        with g.applied() as n:
+            assert n == 1 and torch.get_num_threads() == 1
+            raise KeyboardInterrupt
+    assert torch.get_num_threads() == 2
 
 
 def test_applied_never_raises_the_callers_threads():
@@ -113,7 +154,7 @@ def test_disabled_or_single_thread_never_changes_anything(monkeypatch, two_threa
                              clock=lambda: m.t, set_threads=m.applied.append)):
         m.run(1.0, own_cores=1.0, other_cores=1.0)
         with g.applied() as n:
-            assert n == g.max_threads
+            assert n == torch.get_num_threads() == 2  # what the block runs on
     assert m.applied == []
     monkeypatch.setenv("PARTA2_ADAPTIVE_THREADS", "0")
     assert not ThreadGovernor(2).enabled
@@ -121,11 +162,18 @@ def test_disabled_or_single_thread_never_changes_anything(monkeypatch, two_threa
     assert ThreadGovernor(2).enabled
 
 
-def test_without_counters_it_keeps_its_threads(two_threads):
-    g = ThreadGovernor(2, enabled=True, busy=lambda: None, own=lambda: 1.0,
-                       set_threads=lambda n: pytest.fail("must not set threads"))
+def test_without_counters_it_keeps_its_threads_until_they_come(two_threads):
+    m = FakeMachine()
+    readable = [False]
+    g = ThreadGovernor(2, enabled=True, busy=lambda: m.busy if readable[0] else None,
+                       own=lambda: m.own, clock=lambda: m.t, set_threads=m.applied.append)
+    m.run(1.0, own_cores=1.0, other_cores=1.0)
     with g.applied() as n:
         assert n == 2
+    readable[0] = True
+    assert g.decide() == 2  # the first readable sample starts a window
+    m.run(1.0, own_cores=1.0, other_cores=1.0)
+    assert g.decide() == 1 and m.applied == []
 
 
 def test_proc_readers_parse_the_files(tmp_path):
@@ -140,21 +188,24 @@ def test_proc_readers_parse_the_files(tmp_path):
     assert read_cpu_busy({0, 1}, str(stat)) == pytest.approx(44 / tick)
     assert read_cpu_busy({5}, str(stat)) == 0.0
     assert read_cpu_busy(None, str(tmp_path / "missing")) is None
+    (tmp_path / "bad").write_text("cpu0 10 x\n")
+    assert read_cpu_busy(None, str(tmp_path / "bad")) is None
     me = tmp_path / "self"
     fields = ["S"] + ["0"] * 10 + ["123", "45"] + ["0"] * 30
     me.write_text("4242 (a (b) c) " + " ".join(fields) + "\n")
     assert read_self_cpu(str(me)) == pytest.approx(168 / tick)
+    me.write_text("4242 (cut short) S 1 2\n")
+    assert read_self_cpu(str(me)) is None
 
 
 @pytest.mark.skipif(not HAS_PROC, reason="needs Linux /proc")
 def test_a_real_busy_neighbour_takes_a_thread():
-    g = ThreadGovernor(2, enabled=True, interval=0.5, set_threads=lambda n: None)
     spinner = subprocess.Popen([sys.executable, "-c",
                                 "import time\nt = time.time()\nwhile time.time() - t < 5: pass"])
     try:
         time.sleep(0.3)
-        assert g.decide() == 2  # 0.3 s: too short a window to judge
-        time.sleep(1.2)
+        g = ThreadGovernor(2, cpus=2, enabled=True, interval=0.5, set_threads=lambda n: None)
+        time.sleep(1.0)
         assert g.decide() == 1, f"others used {g.others} cores"
         assert g.others >= 0.6
     finally:
@@ -218,5 +269,6 @@ def test_training_runs_each_step_under_the_governor(tmp_path, monkeypatch, two_t
                       f"train.adaptive_threads={str(adaptive).lower()}"])
     res = train_mod.train(cfg, tmp_path / "data", tmp_path / "run",
                           components=toy_components(num_frames=12), progress=False)
-    assert res.step == 3 and len(steps) == 3
+    assert res.step == 3 and len(steps) == 3 and set(steps) <= {1, 2}
     assert len(made) == 1 and made[0].max_threads == 2 and made[0].enabled == adaptive
+    assert torch.get_num_threads() == 2  # the run leaves the process's count as it was
