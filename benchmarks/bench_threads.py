@@ -1,6 +1,6 @@
 """Benchmark: the thread policy of the default settings, quiet and beside a busy neighbour.
 
-    .venv/bin/python benchmarks/bench_threads.py [--rounds 3] [--frames 8] [--json OUT]
+    .venv/bin/python benchmarks/bench_threads.py [--rounds 3] [--frames 5] [--json OUT]
 
 Workload: bench_sparse's Part-A² UNet (~18 000 voxels of a simulated KITTI-like scan), one
 "frame" = a forward (eval, ``no_grad``) or a forward + backward (train mode), as a
@@ -106,7 +106,7 @@ def run_child(policy: str, load: str, frames: int, backward: bool) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--frames", type=int, default=8)
+    p.add_argument("--frames", type=int, default=5)
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--child", choices=POLICIES, help=argparse.SUPPRESS)
     p.add_argument("--backward", action="store_true", help=argparse.SUPPRESS)
