@@ -9,6 +9,21 @@ from collections.abc import MutableMapping
 from pathlib import Path
 
 
+def usable_cpus() -> set[int] | None:
+    """The CPUs this process may run on (its affinity mask); None where the OS does not say."""
+    try:
+        return os.sched_getaffinity(0)
+    except (AttributeError, OSError):
+        return None
+
+
+def usable_cores() -> int:
+    """How many CPUs this process may run on (:func:`usable_cpus`; ``os.cpu_count()`` where
+    the mask is unknown)."""
+    mask = usable_cpus()
+    return len(mask) if mask else (os.cpu_count() or 1)
+
+
 def cpu_name() -> str:
     """The CPU model (``/proc/cpuinfo``'s "model name"), or what ``platform`` knows."""
     try:

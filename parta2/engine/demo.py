@@ -38,9 +38,10 @@ from parta2.engine.build import Components
 from parta2.engine.config import load_config
 from parta2.engine.evaluate import evaluate_checkpoint, summary_lines
 from parta2.engine.inference import Detector
-from parta2.engine.launch import train_processes, usable_cores
+from parta2.engine.launch import train_processes
 from parta2.engine.train import train
 from parta2.errors import Parta2Error
+from parta2.machine import usable_cores
 from parta2.viz.pictures import write_pictures
 from parta2.viz.sources import viz_frames
 

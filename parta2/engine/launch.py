@@ -50,16 +50,7 @@ from parta2.engine.config import Config
 from parta2.engine.train import TrainResult, train
 from parta2.errors import Parta2Error
 
-__all__ = ["usable_cores", "train_processes"]
-
-
-def usable_cores() -> int:
-    """CPU cores this process may run on (its affinity mask; ``os.cpu_count()`` elsewhere)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
+__all__ = ["train_processes"]
 
 @dataclass
 class _Outcome:

@@ -26,11 +26,11 @@ The callers apply it around whole pieces of work: each training step
 Caveats. torch's thread count is per OS thread for OpenMP, and a thread started *inside*
 a governed block takes the lowered count as its own for good. Where ``/proc/stat`` numbers
 the CPUs otherwise than the affinity mask (LXCFS containers), the others' use is
-undercounted and the governor gives up fewer threads than it should. Outputs do not depend on it where the ops are thread-count independent
-(the sparse engine is, bitwise); torch's dense convolutions may round differently with a
-different thread count (gradients of the demo model differed by at most 7e-7 between 1 and
-2 threads), so a training run that must repeat bitwise should set
-``train.adaptive_threads=false``.
+undercounted and the governor gives up fewer threads than it should. Outputs do not depend
+on it where the ops are thread-count independent (the sparse engine is, bitwise); torch's
+dense convolutions may round differently with a different thread count (gradients of the
+demo model differed by at most 7e-7 between 1 and 2 threads), so a training run that must
+repeat bitwise should set ``train.adaptive_threads=false``.
 
 Elsewhere (no ``/proc``) the governor keeps the thread count it started with.
 """
@@ -38,6 +38,7 @@ Elsewhere (no ``/proc``) the governor keeps the thread count it started with.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import threading
 import time
@@ -45,8 +46,9 @@ from collections.abc import Callable, Iterator
 
 import torch
 
-__all__ = ["ThreadGovernor", "adaptive_threads_enabled", "read_cpu_busy", "read_self_cpu",
-           "usable_cpus"]
+from parta2.machine import usable_cores, usable_cpus
+
+__all__ = ["ThreadGovernor", "adaptive_threads_enabled", "read_cpu_busy", "read_self_cpu"]
 
 ENV_SWITCH = "PARTA2_ADAPTIVE_THREADS"
 #: hysteresis (cores): with C CPUs and n threads, a thread is given up when the others use
@@ -62,14 +64,9 @@ def adaptive_threads_enabled() -> bool:
     return os.environ.get(ENV_SWITCH, "1").strip().lower() not in ("0", "false", "no", "off")
 
 
-def usable_cpus() -> set[int] | None:
-    """The CPUs this process may run on (its affinity mask); None where unknown."""
-    return os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-
-
 def read_cpu_busy(cpus: set[int] | None = None, path: str = "/proc/stat") -> float | None:
     """Busy seconds (all processes; everything but idle and iowait; steal counts as busy) of
-    the CPUs ``cpus`` (default: :func:`usable_cpus`) since boot; None without a readable
+    the CPUs ``cpus`` (default: :func:`parta2.machine.usable_cpus`) since boot; None without a readable
     ``/proc/stat``."""
     if cpus is None:
         cpus = usable_cpus()
@@ -106,8 +103,9 @@ class ThreadGovernor:
 
     Args:
         max_threads: the most threads to use (default: ``torch.get_num_threads()`` now).
-        cpus: how many CPUs this process may use (default: its affinity mask's count): the
-            free ones are these less what the others use.
+        cpus: how many CPUs this process may use (default: its affinity mask's count, read
+            once, as the mask whose busy time :func:`read_cpu_busy` sums): the free ones are
+            these less what the others use.
         interval: the shortest measuring window (s); :meth:`decide` calls in between keep the
             current choice and let the window grow.
         enabled: off: :meth:`applied` never changes anything (default:
@@ -129,15 +127,15 @@ class ThreadGovernor:
                  set_threads: Callable[[int], None] | None = None) -> None:
         self.max_threads = max(1, int(max_threads if max_threads is not None
                                       else torch.get_num_threads()))
+        mask = usable_cpus()
         if cpus is None:
-            mask = usable_cpus()
-            cpus = len(mask) if mask else (os.cpu_count() or self.max_threads)
+            cpus = len(mask) if mask else usable_cores()
         self.cpus = max(1, int(cpus))
         self.threads = self.max_threads
         self.interval = float(interval)
         self.enabled = (adaptive_threads_enabled() if enabled is None else bool(enabled)) \
             and self.max_threads > 1
-        self._busy = busy or read_cpu_busy
+        self._busy = busy or functools.partial(read_cpu_busy, mask)
         self._own = own or read_self_cpu
         self._clock = clock
         self._set = set_threads or torch.set_num_threads

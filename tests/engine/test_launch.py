@@ -15,9 +15,10 @@ from engine_toy import ToyModel, fail_on_rank_one, toy_components, toy_config
 
 from parta2.engine.build import Components
 from parta2.engine.checkpoint import load_checkpoint
-from parta2.engine.launch import train_processes, usable_cores
+from parta2.engine.launch import train_processes
 from parta2.engine.train import seed_everything, train
 from parta2.errors import Parta2Error
+from parta2.machine import usable_cores
 
 STEPS = 2
 OVER = ["train.weight_decay=0.0", "train.grad_clip=0"]
