@@ -160,7 +160,7 @@ def evaluate_model(
     was_training = model.training
     model.eval()
     recall = {c: RecallAccumulator() for c in classes}
-    part = {c: PartErrorAccumulator() for c in classes}
+    part = {c: PartErrorAccumulator(cfg.model.point_head.part_frame) for c in classes}
     gt_annos, det_annos = [], []
     lidar_gt, lidar_det = [], []
     camera_free = getattr(dataset, "format", "kitti") == "custom"

@@ -103,9 +103,13 @@ class RecallAccumulator:
 
 
 class PartErrorAccumulator:
-    """Streams frames; :meth:`result` gives the mean per-object part-location error per axis."""
+    """Streams frames; :meth:`result` gives the mean per-object part-location error per axis.
 
-    def __init__(self) -> None:
+    ``frame``: the frame of the predicted part locations, ``"box"`` or ``"axis"``
+    (``point_head.part_frame``; the targets are computed in the same frame)."""
+
+    def __init__(self, frame: str = "box") -> None:
+        self.frame = frame
         self.errors: list[Tensor] = []  # (M_f, 3) per-object mean abs errors
         self.difficulty: list[Tensor] = []
 
@@ -123,7 +127,7 @@ class PartErrorAccumulator:
         if not bool(fg.any()):
             return
         idx = owner[fg]
-        target = part_location_targets(pts[fg], boxes[idx], clamp=True)  # (G, 3)
+        target = part_location_targets(pts[fg], boxes[idx], clamp=True, frame=self.frame)  # (G, 3)
         err = (part_locs[fg].double() - target).abs()
         sums = torch.zeros(m, 3, dtype=torch.float64, device=pts.device).index_add_(0, idx, err)
         counts = torch.bincount(idx, minlength=m)
@@ -163,9 +167,9 @@ def proposal_recall(proposals: Sequence[Tensor], gt_boxes: Sequence[Tensor],
 
 
 def part_location_error(point_coords: Sequence[Tensor], part_locs: Sequence[Tensor],
-                        gt_boxes: Sequence[Tensor]) -> dict:
+                        gt_boxes: Sequence[Tensor], frame: str = "box") -> dict:
     """Part-location error over frames (lists aligned per frame); see the module doc."""
-    acc = PartErrorAccumulator()
+    acc = PartErrorAccumulator(frame)
     for pc, pl, gt in zip(point_coords, part_locs, gt_boxes, strict=True):
         acc.add(pc, pl, gt)
     return acc.result()

@@ -30,7 +30,9 @@ from parta2.geometry.coders import (
     BinPredictions,
     BinTargets,
     ResidualCoder,
+    PART_FRAMES,
     add_sin_difference,
+    axis_flipped,
     direction_targets,
     part_location_targets,
 )
@@ -81,4 +83,6 @@ __all__ = [
     "BinTargets",
     "BinPredictions",
     "part_location_targets",
+    "PART_FRAMES",
+    "axis_flipped",
 ]

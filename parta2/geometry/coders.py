@@ -402,22 +402,43 @@ def _check_rows(t: Tensor, n: int, cols: int, fn: str, name: str) -> None:
 # --------------------------------------------------------------------------- part locations
 
 
-def part_location_targets(points: Tensor, boxes: Tensor, clamp: bool = False) -> Tensor:
+PART_FRAMES = ("box", "axis")
+
+
+def axis_flipped(headings: Tensor) -> Tensor:
+    """Bool mask (same shape): the headings outside ``[-pi/2, pi/2)``, i.e. those whose box
+    frame the ``"axis"`` part frame turns by pi (:func:`part_location_targets`)."""
+    return torch.remainder(headings + math.pi / 2, 2 * math.pi) >= math.pi
+
+
+def part_location_targets(points: Tensor, boxes: Tensor, clamp: bool = False,
+                          frame: str = "box") -> Tensor:
     """Intra-object part location of each point in its box (DESIGN.md §2), (N, 3).
 
     ``R(-heading) (p - centre) / (dx, dy, dz) + 0.5``: (0.5, 0.5, 0.5) is the box
     centre, (1, ·, ·) the front face (+dx/2 along the heading), (·, 1, ·) the
     left face, (·, ·, 1) the top.
 
+    ``frame="axis"`` takes the heading modulo pi, folded into ``[-pi/2, pi/2)``: the same
+    cuboid, so x and y no longer tell front from back -- (1, ·, ·) is then the end whose
+    outward axis points to LiDAR +x (of the two ends, the one with cos > 0; at exactly
+    +-pi/2 the end towards -y). For boxes that :func:`axis_flipped` marks, x and y are
+    ``1 -`` their ``"box"`` values; z is the same in both frames.
+
     Args:
         points: (N, 3+C) points, LiDAR frame.
         boxes: (N, 7) the box of each point (row-aligned).
         clamp: clamp into [0, 1] (points on a face within tolerance, or
             outside the box, otherwise give values slightly outside).
+        frame: ``"box"`` (the paper) or ``"axis"``.
     """
     fn = "part_location_targets"
     check_points(points, fn, "points")
     _check_rows(boxes, points.shape[0], 7, fn, "boxes")
+    if frame not in PART_FRAMES:
+        raise ValueError(f"{fn}: frame must be one of {PART_FRAMES}, got {frame!r}")
+    if frame == "axis":
+        boxes = torch.cat([boxes[:, :6], limit_period(boxes[:, 6:7], 0.5, math.pi)], dim=1)
     local = points_to_box_frame(points, boxes)  # (N, 3)
     out = local / boxes[:, 3:6].clamp_min(_MIN_SIZE) + 0.5
     return out.clamp(0, 1) if clamp else out

@@ -143,6 +143,13 @@ class PointHeadConfig:
             Zero: the paper ("all points inside the ground-truth boxes are utilized as
             positive points and others are considered as negative points"); OpenPCDet
             ignores a 0.2 m band (the small synthetic configs do).
+        part_frame: the frame of the part locations (targets, predictions, and what
+            stage II pools). ``"box"``: the GT box's, heading and all (the paper,
+            OpenPCDet). ``"axis"``: its heading taken modulo pi, so that x and y no longer
+            depend on which end is the front (``parta2.geometry.part_location_targets``);
+            stage II turns the pooled x and y of each RoI into the RoI's own direction.
+            Our departure, for data whose front/back cue is faint: with ``"box"`` a
+            detector that cannot yet tell front from back can only answer x = y = 0.5.
     """
 
     fc_channels: tuple[int, ...] = ()
@@ -150,6 +157,7 @@ class PointHeadConfig:
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     gt_extra_width: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    part_frame: Literal["box", "axis"] = "box"
 
 
 @dataclass

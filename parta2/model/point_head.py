@@ -80,7 +80,8 @@ class PointTargets:
 
 @torch.no_grad()
 def assign_point_targets(coords: Tensor, batch_idx: Tensor, gt_boxes: Tensor, gt_labels: Tensor,
-                         extra_width: tuple[float, float, float]) -> PointTargets:
+                         extra_width: tuple[float, float, float],
+                         part_frame: str = "box") -> PointTargets:
     """Segmentation / part targets of the stage-I points.
 
     Args:
@@ -89,6 +90,7 @@ def assign_point_targets(coords: Tensor, batch_idx: Tensor, gt_boxes: Tensor, gt
         gt_boxes: (B, M, 7) zero-padded GT boxes.
         gt_labels: (B, M) int64 labels 1..K, 0 = padding.
         extra_width: (3,) metres added to (dx, dy, dz) for the ignore band.
+        part_frame: ``"box"`` or ``"axis"`` (``PointHeadConfig.part_frame``).
     """
     p = coords.shape[0]
     labels = torch.zeros(p, dtype=torch.int64, device=coords.device)
@@ -114,7 +116,8 @@ def assign_point_targets(coords: Tensor, batch_idx: Tensor, gt_boxes: Tensor, gt
     fg = labels > 0
     parts = coords.new_zeros(p, 3)
     if bool(fg.any()):
-        parts[fg] = part_location_targets(coords[fg], point_boxes[fg]).clamp(0.0, 1.0)
+        parts[fg] = part_location_targets(coords[fg], point_boxes[fg],
+                                          frame=part_frame).clamp(0.0, 1.0)
     return PointTargets(labels=labels, gt_boxes=point_boxes, part_targets=parts)
 
 
@@ -156,7 +159,8 @@ class PointHead(nn.Module):
 
     def assign_targets(self, coords: Tensor, batch_idx: Tensor, gt_boxes: Tensor,
                        gt_labels: Tensor) -> PointTargets:
-        return assign_point_targets(coords, batch_idx, gt_boxes, gt_labels, self.cfg.gt_extra_width)
+        return assign_point_targets(coords, batch_idx, gt_boxes, gt_labels, self.cfg.gt_extra_width,
+                                    self.cfg.part_frame)
 
     def loss(self, out: PointOutputs, targets: PointTargets) -> tuple[Tensor, Tensor | None]:
         """(L_seg, L_part) as in the module docstring (unweighted); L_part None without parts."""

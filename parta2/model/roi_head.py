@@ -59,7 +59,8 @@ from torch import Tensor, nn
 
 from parta2 import sparse as sp
 from parta2.capture import capturing
-from parta2.geometry import enlarge_boxes, nms_bev, nms_bev_multiclass, points_to_box_frame
+from parta2.geometry import (axis_flipped, enlarge_boxes, nms_bev, nms_bev_multiclass,
+                             points_to_box_frame)
 from parta2.geometry.nms import nms_bev_graph
 from parta2.model.backbone import NormConfig, subm
 from parta2.model.config import LossWeights, ModelConfig, RoIHeadConfig
@@ -132,7 +133,7 @@ def _graph_sites(idx: Tensor, r: int, empty_rois: str) -> Tensor:
 
 
 def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch_size: int,
-              cfg: RoIHeadConfig, pooled_part: str = "part") -> PooledRoIs:
+              cfg: RoIHeadConfig, pooled_part: str = "part", part_frame: str = "box") -> PooledRoIs:
     """RoI-aware pooling of the stage-I points of each RoI's frame.
 
     Args:
@@ -144,6 +145,11 @@ def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch
         pooled_part: what the first 3 averaged channels hold (``roi_head.pooled_part``):
             ``"part"`` part locations, ``"canonical_xyz"`` / ``"lidar_xyz"`` the points'
             coordinates in the RoI frame / the LiDAR frame.
+        part_frame: the frame of the predicted part locations (``point_head.part_frame``).
+            With ``"axis"`` the pooled x and y of each RoI whose heading
+            :func:`~parta2.geometry.axis_flipped` marks are turned into the RoI's own
+            direction (``1 -`` the cell's mean, over the points that carry a part
+            location), so that stage II always sees them in its RoI's frame.
     """
     _check_sorted(roi_batch)
     if pooled_part not in ("part", "canonical_xyz", "lidar_xyz"):
@@ -151,9 +157,12 @@ def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch
     size = tuple(int(n) for n in cfg.pool_size)
     seg = points.seg_scores.detach().unsqueeze(1)  # (P, 1)
     part = points.part_locs.detach() if pooled_part == "part" else points.coords.detach()[:, :3]
+    carries = torch.ones_like(seg)  # (P, 1): the point's part location is pooled
     if pooled_part == "part" and cfg.part_score_threshold > 0:
-        part = part * (seg >= cfg.part_score_threshold).to(part.dtype)
-    part_feats = torch.cat([part.to(seg.dtype), seg], dim=1)  # (P, 4)
+        carries = (seg >= cfg.part_score_threshold).to(seg.dtype)
+        part = part * carries.to(part.dtype)
+    turn = pooled_part == "part" and part_frame == "axis"
+    part_feats = torch.cat([part.to(seg.dtype), seg] + ([carries] if turn else []), dim=1)  # (P, 4|5)
     cap = cfg.pool_max_points_per_voxel
     parts, feats, occs = [], [], []
     for b in range(batch_size):
@@ -176,6 +185,10 @@ def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch
         return PooledRoIs(part_v, points.features.new_zeros(r, *size, c),
                           torch.zeros(r, *size, dtype=torch.bool, device=pool_boxes.device))
     part_v, feat_v, occ_v = torch.cat(parts), torch.cat(feats), torch.cat(occs)
+    if turn:  # axis-frame x, y -> the RoI's frame: 1 - x over the cell's part-carrying points
+        flip = axis_flipped(pool_boxes[:, 6]).view(r, 1, 1, 1, 1)
+        xy, share = part_v[..., :2], part_v[..., PART_CHANNELS:]
+        part_v = torch.cat([torch.where(flip, share - xy, xy), part_v[..., 2:PART_CHANNELS]], -1)
     if pooled_part == "canonical_xyz":  # cell-mean LiDAR xyz -> canonical xyz, empty cells stay 0
         box = pool_boxes.to(part_v.dtype).view(r, 1, 1, 1, 7)
         canon = points_to_box_frame(part_v[..., :3], box)  # (R, X, Y, Z, 3)
@@ -290,16 +303,18 @@ class RoIHead(nn.Module):
         class_names: label k is ``class_names[k - 1]``.
         class_sizes: (K, 3) mean (l, w, h) per class (fixed-size pooling only).
         pooled_part: what the averaged channels hold (``roi_head.pooled_part``).
+        part_frame: the frame of the predicted part locations (``point_head.part_frame``).
         loss_weights: ``roi_score`` / ``roi_box`` / ``roi_corner`` weights.
     """
 
     def __init__(self, cfg: RoIHeadConfig, aggregation: nn.Module, class_names: list[str],
                  class_sizes: list[tuple[float, float, float]], pooled_part: str,
-                 loss_weights: LossWeights):
+                 loss_weights: LossWeights, part_frame: str = "box"):
         super().__init__()
         self.cfg = cfg
         self.class_names = list(class_names)
         self.pooled_part = pooled_part
+        self.part_frame = part_frame
         self.loss_weights = loss_weights
         self.register_buffer("class_sizes", torch.tensor(class_sizes, dtype=torch.float32),
                              persistent=False)  # (K, 3)
@@ -335,7 +350,7 @@ class RoIHead(nn.Module):
                 batch_size: int) -> RoIPredictions:
         """Score logits and residuals of R RoIs (R >= 1) sorted by frame."""
         pooled = pool_rois(points, self.pool_boxes(rois, roi_labels), roi_batch, batch_size,
-                           self.cfg, self.pooled_part)
+                           self.cfg, self.pooled_part, self.part_frame)
         x = self.shared_fc(self.aggregation(pooled))  # (R, 512)
         score = self.score_out(self.score_fc(x)).squeeze(1)  # (R,)
         deltas = self.box_out(self.box_fc(x))  # (R, 7)
@@ -438,4 +453,5 @@ def build_roi_head(cfg: ModelConfig, class_names: list[str],
     else:
         raise ValueError(f"roi_head.aggregation must be 'paper', 'sparse_conv' or 'fc', "
                          f"got {rh.aggregation!r}")
-    return RoIHead(rh, agg, class_names, class_sizes, str(rh.pooled_part), cfg.loss)
+    return RoIHead(rh, agg, class_names, class_sizes, str(rh.pooled_part), cfg.loss,
+                   str(cfg.point_head.part_frame))

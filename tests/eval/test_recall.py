@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -66,3 +68,14 @@ def test_part_error_is_a_mean_over_objects():
     assert res["by_difficulty"]["hard"]["num_objects"] == 2  # cumulative levels
     assert part_location_error([pts], [pred], [boxes])["mean"] == pytest.approx(0.05)
     assert PartErrorAccumulator().result()["mean"] is None
+    # the axis frame scores predictions made in that frame: the same boxes turned round
+    # by pi leave its targets, and so its error, unchanged
+    turned = boxes.clone()
+    turned[:, 6] += math.pi
+    axis_pred = pred.clone()
+    axis_pred[1:4] = part_location_targets(pts[1:4], boxes[[1, 1, 1]], frame="axis") + torch.tensor(
+        [0.0, 0.1, 0.0])
+    for b in (boxes, turned):
+        got = part_location_error([pts], [axis_pred], [b], frame="axis")
+        assert got["x"] == pytest.approx(0.1) and got["y"] == pytest.approx(0.05)
+        assert got["z"] == pytest.approx(0.0, abs=1e-7)

@@ -12,6 +12,7 @@ from parta2.geometry import (
     BinCoder,
     ResidualCoder,
     add_sin_difference,
+    axis_flipped,
     direction_targets,
     limit_period,
     part_location_targets,
@@ -177,3 +178,32 @@ def test_part_location_targets(device):
     assert ((part_location_targets(far, boxes[idx]) - 0.5).abs() > 0.5).any(dim=1).all()
     clamped = part_location_targets(far, boxes[idx], clamp=True)
     assert (clamped >= 0).all() and (clamped <= 1).all()
+
+
+def test_axis_part_frame_ignores_the_front(device):
+    """``frame="axis"``: the heading modulo pi -- the same targets for h and h + pi, x and y
+    mirrored (``1 -``) against the box frame exactly where ``axis_flipped`` says."""
+    rng = np.random.default_rng(5)
+    boxes = torch.as_tensor(random_boxes(rng, 30), device=device)
+    edge = torch.tensor([math.pi / 2, -math.pi / 2, math.pi, -math.pi, 0.0], dtype=boxes.dtype,
+                        device=device)
+    boxes[:5, 6] = edge  # the fold's boundaries by hand
+    p, idx = _points_in(boxes.cpu(), 30, rng)
+    p, idx = p.to(device), idx.to(device)
+    b = boxes[idx]
+    box_frame = part_location_targets(p, b)
+    axis = part_location_targets(p, b, frame="axis")
+    turned = b.clone()
+    turned[:, 6] += math.pi
+    torch.testing.assert_close(part_location_targets(p, turned, frame="axis"), axis,
+                               atol=1e-9, rtol=0)
+    flip = axis_flipped(b[:, 6])
+    mirrored = torch.where(flip[:, None], 1 - box_frame[:, :2], box_frame[:, :2])
+    torch.testing.assert_close(axis[:, :2], mirrored, atol=1e-9, rtol=0)
+    torch.testing.assert_close(axis[:, 2], box_frame[:, 2], atol=1e-12, rtol=0)
+    assert axis_flipped(edge).tolist() == [True, False, True, True, False]
+    # the folded heading is the box's own exactly when not flipped
+    folded = limit_period(boxes[:, 6], 0.5, math.pi)
+    assert torch.equal(axis_flipped(boxes[:, 6]), limit_period(folded - boxes[:, 6]).abs() > 1)
+    with pytest.raises(ValueError, match="frame"):
+        part_location_targets(p, b, frame="heading")

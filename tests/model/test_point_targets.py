@@ -73,3 +73,26 @@ def test_points_of_other_frames_and_padding_are_background():
     pts = torch.tensor([[5.0, 0.0, -1.0], [5.0, 0.0, -1.0], [0.0, 0.0, 0.0]])
     t = assign_point_targets(pts, torch.tensor([0, 1, 1]), boxes, labels, (0.2, 0.2, 0.2))
     assert t.labels.tolist() == [1, 0, 0]
+
+
+@settings(max_examples=20, deadline=None)
+@given(heading=st.floats(-3.0, 3.0), seed=st.integers(0, 1000))
+def test_axis_part_targets_are_the_same_for_a_car_turned_round(heading, seed):
+    """``part_frame="axis"``: a GT box and the same box facing the other way give the same
+    part targets; the box frame gives them mirrored in x and y."""
+    import numpy as np
+
+    box = torch.tensor([car(10.0, 1.0, heading)])
+    turned = box.clone()
+    turned[0, 6] += math.pi
+    pts = torch.from_numpy(box_surface_points(box[0].numpy(), np.random.default_rng(seed))).float()
+    pts = box[:, :3] + 0.999 * (pts - box[:, :3])
+    idx, one = torch.zeros(len(pts), dtype=torch.int64), torch.ones(1, 1, dtype=torch.int64)
+
+    def parts(b, frame):
+        return assign_point_targets(pts, idx, b[None], one, (0.2, 0.2, 0.2), frame).part_targets
+
+    torch.testing.assert_close(parts(box, "axis"), parts(turned, "axis"), atol=1e-5, rtol=0)
+    a, t = parts(box, "box"), parts(turned, "box")
+    torch.testing.assert_close(a[:, :2], 1 - t[:, :2], atol=1e-5, rtol=0)
+    torch.testing.assert_close(a[:, 2], t[:, 2], atol=1e-6, rtol=0)

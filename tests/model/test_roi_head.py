@@ -10,7 +10,7 @@ import torch
 from model_testkit import CLASSES, CONFIGS, TINY_RANGE, car, make_batch, person, surface_frame
 
 from parta2.config import from_dict, load_yaml
-from parta2.geometry import iou_bev
+from parta2.geometry import iou_bev, part_location_targets
 from parta2.model.builder import build_model
 from parta2.model.config import ModelConfig, RoIHeadConfig
 from parta2.model.roi_coder import to_canonical
@@ -207,6 +207,37 @@ def test_pooling_channels_score_mask_and_canonical_coordinates():
     canon = to_canonical(xyz, roi.expand(300, 7))
     expect = cell_mean(canon)
     assert torch.allclose(pooled.part.reshape(64, 4)[:, :3], expect, atol=1e-4)
+
+
+@pytest.mark.parametrize("heading", [0.7, 2.5, -math.pi / 2, math.pi / 2, -2.0])
+def test_axis_part_frame_pools_in_each_rois_own_direction(heading):
+    """With ``part_frame="axis"`` (part locations that ignore the front) stage II sees, in
+    every RoI, what the box frame would have given for that RoI's own heading: two RoIs on
+    the same points, facing opposite ways, pool mirrored parts."""
+    torch.manual_seed(1)
+    roi = torch.tensor([[3.0, -1.0, 0.5, 4.0, 2.0, 1.6, heading]])
+    local = (torch.rand(300, 3) - 0.5) * torch.tensor([4.4, 2.4, 1.8])
+    c, s = math.cos(heading), math.sin(heading)
+    xyz = torch.stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c,
+                       local[:, 2]], 1) + roi[0, :3]
+    seg = torch.rand(300)  # some below part_score_threshold: their parts are left out
+    both = torch.cat([roi, roi + torch.tensor([0, 0, 0, 0, 0, 0, math.pi])])
+    cfg = RoIHeadConfig(pool_size=(4, 4, 4))
+    axis = part_location_targets(xyz, roi.expand(300, 7), clamp=True, frame="axis")
+    pooled = pool_rois(_points(xyz, seg, part=axis), both, torch.zeros(2, dtype=torch.int64), 1,
+                       cfg, pooled_part="part", part_frame="axis")
+    for k in range(2):
+        own = part_location_targets(xyz, both[k:k + 1].expand(300, 7), clamp=True)
+        expect = pool_rois(_points(xyz, seg, part=own), both[k:k + 1],
+                           torch.zeros(1, dtype=torch.int64), 1, cfg, pooled_part="part")
+        torch.testing.assert_close(pooled.part[k], expect.part[0], atol=1e-5, rtol=0)
+        assert torch.equal(pooled.occupied[k], expect.occupied[0])
+    # the box frame pools the given parts as they are: the opposite RoI's grid is the same
+    # cells, mirrored in x and y, holding the same values
+    plain = pool_rois(_points(xyz, seg, part=axis), both, torch.zeros(2, dtype=torch.int64), 1,
+                      cfg, pooled_part="part")
+    torch.testing.assert_close(plain.part[0], plain.part[1].flip(0, 1), atol=1e-5, rtol=0)
+    assert not torch.allclose(pooled.part[0], pooled.part[1].flip(0, 1), atol=1e-3)
 
 
 def test_pooling_keeps_frames_apart():
