@@ -137,10 +137,17 @@ def export_openpcdet(path: str | Path, out: str | Path) -> dict:
 
     Raises:
         CheckpointError: the model has a layer OpenPCDet's models do not (the message lists
-            the keys).
+            the keys), or was trained with part locations OpenPCDet does not read
+            (``model.point_head.part_frame`` other than ``"box"``).
     """
     ckpt = load_checkpoint(path, for_inference=True)
     progress = ckpt.get("progress", {})
+    frame = ckpt["config"].get("model", {}).get("point_head", {}).get("part_frame", "box")
+    if frame != "box":
+        raise CheckpointError(
+            f"{path}: trained with model.point_head.part_frame={frame!r}; OpenPCDet's stage II "
+            "reads part locations in the box frame (part_frame 'box'), so its detections "
+            "from these weights would be wrong")
     try:
         state = to_openpcdet(ckpt["model"])
     except OpenPCDetKeyError as exc:

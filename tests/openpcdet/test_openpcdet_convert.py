@@ -14,7 +14,8 @@ from parta2.cli import main
 from parta2.engine.checkpoint import CheckpointError
 from parta2.engine.config import load_config
 from parta2.engine.inference import Detector
-from parta2.engine.openpcdet import model_from_openpcdet, preset_for, read_openpcdet_state
+from parta2.engine.openpcdet import (export_openpcdet, model_from_openpcdet, preset_for,
+                                     read_openpcdet_state)
 from parta2.model.builder import build_model
 from parta2.model.openpcdet import OpenPCDetKeyError, from_openpcdet, to_openpcdet
 
@@ -180,3 +181,17 @@ def test_convert_back_to_openpcdet_is_exact(tmp_path, weights, capsys):
         assert torch.equal(state[k], v), k
     assert main(["convert", "--to", "openpcdet", str(mid), "--out", str(back),
                  "--set", "model.roi_head.score_threshold=0.3"]) == 2
+
+
+def test_axis_part_frame_weights_are_not_written_for_openpcdet(tmp_path, weights):
+    """OpenPCDet's stage II reads box-frame part locations: weights trained with
+    ``point_head.part_frame: axis`` are refused, naming the setting, not silently converted."""
+    src = tmp_path / "PartA2_free.pth"
+    torch.save({"model_state": weights["free"]}, src)
+    mid = tmp_path / "a2free_axis.pt"
+    assert main(["convert", str(src), "--out", str(mid),
+                 "--set", "model.point_head.part_frame=axis"]) == 0
+    with pytest.raises(CheckpointError, match="part_frame='axis'"):
+        export_openpcdet(mid, tmp_path / "back.pth")
+    assert main(["convert", "--to", "openpcdet", str(mid), "--out", str(tmp_path / "b.pth")]) == 1
+    assert not (tmp_path / "back.pth").exists() and not (tmp_path / "b.pth").exists()
