@@ -85,3 +85,60 @@ def apply_openmp_policy(environ: MutableMapping[str, str] | None = None) -> dict
     for key, value in OPENMP_DEFAULTS.items():
         env[key] = value
     return dict(OPENMP_DEFAULTS)
+
+
+# glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+#: What :func:`apply_malloc_policy` asks of glibc: no ``mmap`` for large blocks, and keep up to
+#: 1 GiB of freed memory at the top of the heap.
+MALLOC_POLICY = {"M_MMAP_MAX": 0, "M_TRIM_THRESHOLD": 1 << 30}
+_applied_malloc: dict[str, int] | None = None
+
+
+def _allocator_preloaded(environ: MutableMapping[str, str]) -> bool:
+    return any(name in environ.get("LD_PRELOAD", "") for name in ("jemalloc", "tcmalloc", "mimalloc"))
+
+
+def apply_malloc_policy(environ: MutableMapping[str, str] | None = None, *, mallopt=None) -> dict[str, int]:
+    """Make glibc reuse freed large blocks instead of mapping fresh pages for each; returns what
+    was set (empty where nothing was: not glibc, or the environment chooses).
+
+    Why: glibc serves every block above 32 MB with a fresh ``mmap`` and unmaps it on free, so
+    such a tensor costs a page fault per 4 KiB page each time it is made -- on this project's
+    VMs several microseconds each. Training makes several every step (the demo's first
+    stage-II FC has 22.5 M weights: its 90 MB gradient, AdamW's temporaries; the KITTI
+    config's BEV maps are 18-36 MB). With ``M_MMAP_MAX=0`` they come from the heap, where a
+    freed block is reused; the heap keeps up to 1 GiB free at its top (``M_TRIM_THRESHOLD``)
+    instead of returning it, so the process's resident memory stays near its peak. What it
+    bought: benchmarks/RESULTS.md ("Fresh pages").
+
+    Left alone when ``PARTA2_MALLOC=system`` is set, when the environment sets any glibc
+    ``MALLOC_*`` tunable or ``GLIBC_TUNABLES``, or when ``LD_PRELOAD`` names jemalloc,
+    tcmalloc or mimalloc. Applies once per process. ``mallopt``: the function to call instead
+    of glibc's (tests)."""
+    global _applied_malloc
+    env = os.environ if environ is None else environ
+    if env.get("PARTA2_MALLOC", "").lower() in ("system", "0", "off"):
+        return {}
+    if any(k.startswith("MALLOC_") for k in env) or "GLIBC_TUNABLES" in env or _allocator_preloaded(env):
+        return {}
+    if mallopt is None:
+        if _applied_malloc is not None:
+            return dict(_applied_malloc)
+        try:
+            libc = os.confstr("CS_GNU_LIBC_VERSION") or ""
+        except (AttributeError, ValueError, OSError):
+            libc = ""
+        if not libc.startswith("glibc"):
+            return {}
+        try:
+            import ctypes
+
+            mallopt = ctypes.CDLL(None).mallopt
+        except (OSError, AttributeError):
+            return {}
+    codes = {"M_MMAP_MAX": _M_MMAP_MAX, "M_TRIM_THRESHOLD": _M_TRIM_THRESHOLD}
+    done = {k: v for k, v in MALLOC_POLICY.items() if mallopt(codes[k], v) == 1}
+    if environ is None:
+        _applied_malloc = done
+    return done

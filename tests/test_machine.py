@@ -10,7 +10,8 @@ import sys
 import pytest
 
 from parta2.cli import main
-from parta2.machine import OPENMP_DEFAULTS, apply_openmp_policy, cpu_flags, has_native_bf16
+from parta2.machine import (MALLOC_POLICY, OPENMP_DEFAULTS, apply_malloc_policy, apply_openmp_policy,
+                            cpu_flags, has_native_bf16)
 
 KEYS = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
 
@@ -93,3 +94,47 @@ def test_importing_parta2_before_torch_sets_the_policy(torch_first):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == ("None" if torch_first else "PASSIVE")
+
+
+FAULTS = """
+import resource, sys
+import parta2, torch
+def faults():
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    torch.empty(16 << 20).fill_(1.0)  # 64 MB, above glibc's largest mmap threshold
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+faults()
+print(min(faults() for _ in range(3)))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def test_large_blocks_are_reused_not_mapped_afresh():
+    """With the policy a 64 MB tensor made again takes its pages from the heap (a few page
+    faults); with ``PARTA2_MALLOC=system`` each one is a fresh mapping (one fault per 4 KiB
+    page, ~16k)."""
+    def run(**env):
+        clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+        out = subprocess.run([sys.executable, "-c", FAULTS], env={**clean, **env},
+                             capture_output=True, text=True, check=True)
+        return int(out.stdout.split()[-1])
+
+    kept, system = run(), run(PARTA2_MALLOC="system")
+    assert kept < 200 and system > 4000, (kept, system)
+
+
+def test_malloc_policy_leaves_a_chosen_allocator_alone():
+    calls = []
+
+    def mallopt(code, value):
+        calls.append((code, value))
+        return 1
+
+    assert apply_malloc_policy({}, mallopt=mallopt) == MALLOC_POLICY
+    assert calls == [(-4, 0), (-1, 1 << 30)]
+    for env in ({"PARTA2_MALLOC": "system"}, {"MALLOC_ARENA_MAX": "2"},
+                {"GLIBC_TUNABLES": "glibc.malloc.mmap_max=1"},
+                {"LD_PRELOAD": "/usr/lib/libjemalloc.so.2"}):
+        calls.clear()
+        assert apply_malloc_policy(env, mallopt=mallopt) == {} and calls == []
+    assert apply_malloc_policy({}, mallopt=lambda c, v: 0) == {}  # refused: nothing set
