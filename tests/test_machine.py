@@ -10,8 +10,14 @@ import sys
 import pytest
 
 from parta2.cli import main
-from parta2.machine import (MALLOC_POLICY, OPENMP_DEFAULTS, apply_malloc_policy, apply_openmp_policy,
-                            cpu_flags, has_native_bf16)
+from parta2.machine import (
+    MALLOC_POLICY,
+    OPENMP_DEFAULTS,
+    apply_malloc_policy,
+    apply_openmp_policy,
+    cpu_flags,
+    has_native_bf16,
+)
 
 KEYS = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
 

@@ -26,11 +26,11 @@ from parta2.geometry.boxes import (
     rotate_points_z,
 )
 from parta2.geometry.coders import (
+    PART_FRAMES,
     BinCoder,
     BinPredictions,
     BinTargets,
     ResidualCoder,
-    PART_FRAMES,
     add_sin_difference,
     axis_flipped,
     direction_targets,

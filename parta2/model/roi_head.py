@@ -59,8 +59,13 @@ from torch import Tensor, nn
 
 from parta2 import sparse as sp
 from parta2.capture import capturing
-from parta2.geometry import (axis_flipped, enlarge_boxes, nms_bev, nms_bev_multiclass,
-                             points_to_box_frame)
+from parta2.geometry import (
+    axis_flipped,
+    enlarge_boxes,
+    nms_bev,
+    nms_bev_multiclass,
+    points_to_box_frame,
+)
 from parta2.geometry.nms import nms_bev_graph
 from parta2.model.backbone import NormConfig, subm
 from parta2.model.config import LossWeights, ModelConfig, RoIHeadConfig

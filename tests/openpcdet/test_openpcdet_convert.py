@@ -14,8 +14,12 @@ from parta2.cli import main
 from parta2.engine.checkpoint import CheckpointError
 from parta2.engine.config import load_config
 from parta2.engine.inference import Detector
-from parta2.engine.openpcdet import (export_openpcdet, model_from_openpcdet, preset_for,
-                                     read_openpcdet_state)
+from parta2.engine.openpcdet import (
+    export_openpcdet,
+    model_from_openpcdet,
+    preset_for,
+    read_openpcdet_state,
+)
 from parta2.model.builder import build_model
 from parta2.model.openpcdet import OpenPCDetKeyError, from_openpcdet, to_openpcdet
 
