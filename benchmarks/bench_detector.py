@@ -38,9 +38,10 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from parta2.machine import apply_openmp_policy
+from parta2.machine import apply_malloc_policy, apply_openmp_policy
 
 apply_openmp_policy()  # before torch loads: what the parta2 command runs with
+apply_malloc_policy()  # what Detector and training run with (PARTA2_MALLOC=system: without)
 
 import torch  # noqa: E402
 

@@ -8,19 +8,17 @@ does, unless the environment already chooses (:func:`parta2.machine.apply_openmp
 beside any other busy process, libgomp's spinning made 2 threads slower than 1). Imported
 after torch, it changes nothing: the OpenMP runtime has read its settings by then.
 
-It also asks glibc to reuse freed large blocks instead of mapping fresh pages for each
-(:func:`parta2.machine.apply_malloc_policy`; ``PARTA2_MALLOC=system`` leaves malloc alone).
+The import leaves malloc alone: the ``parta2`` command, ``Detector``, training and evaluation
+ask glibc to reuse freed large blocks (:func:`parta2.machine.apply_malloc_policy`).
 """
 
 import sys as _sys
 
-from parta2.machine import apply_malloc_policy as _apply_malloc_policy
 from parta2.machine import apply_openmp_policy as _apply_openmp_policy
 from parta2.version import __version__
 
 if "torch" not in _sys.modules:
     _apply_openmp_policy()
-_apply_malloc_policy()
 
 __all__ = ["Detector", "__version__"]
 

@@ -112,19 +112,26 @@ def apply_malloc_policy(environ: MutableMapping[str, str] | None = None, *, mall
     instead of returning it, so the process's resident memory stays near its peak. What it
     bought: benchmarks/RESULTS.md ("Fresh pages").
 
-    Left alone when ``PARTA2_MALLOC=system`` is set, when the environment sets any glibc
-    ``MALLOC_*`` tunable or ``GLIBC_TUNABLES``, or when ``LD_PRELOAD`` names jemalloc,
-    tcmalloc or mimalloc. Applies once per process. ``mallopt``: the function to call instead
-    of glibc's (tests)."""
+    The heap reuses a freed block for a request of the same size once it holds enough of them
+    (torch's 64-byte-aligned requests need a little more than the block they freed, so the
+    first few repeats of a size still grow the heap); freed memory in the middle of the heap
+    is never returned: a KITTI-scale training run peaked 13-18 % higher.
+
+    Called by the ``parta2`` command, ``Detector``, ``train`` and ``evaluate_model``, not by
+    ``import parta2``: a process that only imports parta2 keeps its malloc. Left alone when
+    ``PARTA2_MALLOC=system`` is set, when the environment sets any glibc ``MALLOC_*``
+    tunable or ``GLIBC_TUNABLES``, or when ``LD_PRELOAD`` names jemalloc, tcmalloc or
+    mimalloc. Applies once per process (a later call returns what the first set).
+    ``mallopt``: the function to call instead of glibc's (tests)."""
     global _applied_malloc
+    if mallopt is None and environ is None and _applied_malloc is not None:
+        return dict(_applied_malloc)
     env = os.environ if environ is None else environ
     if env.get("PARTA2_MALLOC", "").lower() in ("system", "0", "off"):
         return {}
     if any(k.startswith("MALLOC_") for k in env) or "GLIBC_TUNABLES" in env or _allocator_preloaded(env):
         return {}
     if mallopt is None:
-        if _applied_malloc is not None:
-            return dict(_applied_malloc)
         try:
             libc = os.confstr("CS_GNU_LIBC_VERSION") or ""
         except (AttributeError, ValueError, OSError):

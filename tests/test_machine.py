@@ -105,28 +105,48 @@ def test_importing_parta2_before_torch_sets_the_policy(torch_first):
 FAULTS = """
 import resource, sys
 import parta2, torch
+from parta2.machine import apply_malloc_policy
+if sys.argv[1] == "policy":
+    assert apply_malloc_policy()
 def faults():
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     torch.empty(16 << 20).fill_(1.0)  # 64 MB, above glibc's largest mmap threshold
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-faults()
-print(min(faults() for _ in range(3)))
+for _ in range(10):  # torch's aligned requests reuse a freed block once the heap holds a few
+    faults()
+print(min(faults() for _ in range(4)))
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc")
+def _glibc_without_huge_pages() -> bool:
+    try:
+        libc = os.confstr("CS_GNU_LIBC_VERSION") or ""
+        thp = open("/sys/kernel/mm/transparent_hugepage/enabled").read()
+    except (AttributeError, ValueError, OSError):
+        return False
+    return libc.startswith("glibc") and "[always]" not in thp  # 2 MB pages: too few faults to tell
+
+
+@pytest.mark.skipif(not _glibc_without_huge_pages(), reason="glibc malloc, 4 KiB pages")
 def test_large_blocks_are_reused_not_mapped_afresh():
     """With the policy a 64 MB tensor made again takes its pages from the heap (a few page
-    faults); with ``PARTA2_MALLOC=system`` each one is a fresh mapping (one fault per 4 KiB
-    page, ~16k)."""
-    def run(**env):
-        clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
-        out = subprocess.run([sys.executable, "-c", FAULTS], env={**clean, **env},
+    faults); without it each one is a fresh mapping (one fault per 4 KiB page, ~16k)."""
+    def run(mode):
+        clean = {k: v for k, v in os.environ.items()
+                 if not k.startswith("MALLOC_") and k not in ("GLIBC_TUNABLES", "LD_PRELOAD",
+                                                             "PARTA2_MALLOC")}
+        out = subprocess.run([sys.executable, "-c", FAULTS, mode], env=clean,
                              capture_output=True, text=True, check=True)
         return int(out.stdout.split()[-1])
 
-    kept, system = run(), run(PARTA2_MALLOC="system")
+    kept, system = run("policy"), run("system")
     assert kept < 200 and system > 4000, (kept, system)
+
+
+def test_importing_parta2_leaves_malloc_alone():
+    code = "import parta2, parta2.machine as m; print(m._applied_malloc is None)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split()[-1] == "True"
 
 
 def test_malloc_policy_leaves_a_chosen_allocator_alone():

@@ -26,7 +26,7 @@ import traceback
 from pathlib import Path
 
 from parta2.errors import Parta2Error
-from parta2.machine import apply_openmp_policy
+from parta2.machine import apply_malloc_policy, apply_openmp_policy
 from parta2.version import __version__
 
 EXIT_ERROR = 1
@@ -451,6 +451,7 @@ def _close_progress_bars() -> None:
 
 def main(argv: list[str] | None = None) -> int:
     apply_openmp_policy()  # before any command imports torch (parta2.machine says why)
+    apply_malloc_policy()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

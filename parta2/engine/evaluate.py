@@ -52,6 +52,7 @@ from parta2.engine.build import default_components, model_from_checkpoint
 from parta2.engine.threads import ThreadGovernor
 from parta2.errors import ConfigError, DataFormatError
 from parta2.eval.recall import PartErrorAccumulator, RecallAccumulator
+from parta2.machine import apply_malloc_policy
 from parta2.structures import Detections
 
 __all__ = [
@@ -150,6 +151,7 @@ def evaluate_model(
     Returns:
         the metrics.json content.
     """
+    apply_malloc_policy()  # reuse freed large blocks frame after frame (parta2.machine)
     device = torch.device(device) if device is not None else next(model.parameters()).device
     classes = list(cfg.class_names)
     make_loader = make_loader or default_components().make_loader

@@ -29,6 +29,7 @@ from torch import nn
 from parta2.engine.build import model_from_checkpoint
 from parta2.engine.config import Config
 from parta2.engine.threads import ThreadGovernor
+from parta2.machine import apply_malloc_policy
 from parta2.structures import Detections, Frame
 
 __all__ = ["Detector", "DetectWarning", "detections_to_json"]
@@ -43,6 +44,7 @@ class Detector:
     """A trained model plus the data config it expects (see the module doc)."""
 
     def __init__(self, model: nn.Module, cfg: Config, device: torch.device | None = None) -> None:
+        apply_malloc_policy()  # reuse freed large blocks frame after frame (parta2.machine)
         self.model = model.eval()
         self.cfg = cfg
         self.device = (torch.device(device) if device is not None

@@ -107,6 +107,7 @@ def model_from_openpcdet(path: str | Path, config: str | Path | Config | None = 
         cfg = config
     else:
         cfg = load_config(config, overrides)
+    _check_part_frame(cfg.model.point_head.part_frame, path)
     with SkipRandomInit():  # every weight comes from the checkpoint (strict load)
         model = build_model(cfg.model, cfg.class_names)
     try:
@@ -129,6 +130,16 @@ def convert_openpcdet(path: str | Path, out: str | Path, config: str | Path | No
     return info
 
 
+def _check_part_frame(frame: str, path: str | Path) -> None:
+    """OpenPCDet's part locations are in the box frame; weights of the other frame, either
+    way, would give wrong stage-II inputs without an error."""
+    if frame != "box":
+        raise CheckpointError(
+            f"{path}: model.point_head.part_frame={frame!r}; OpenPCDet's part locations are in "
+            "the box frame (part_frame 'box'), so these weights would pool wrong part "
+            "locations in stage II")
+
+
 def export_openpcdet(path: str | Path, out: str | Path) -> dict:
     """Write ``out``, an OpenPCDet checkpoint (``{"epoch", "it", "model_state", "version"}``,
     no optimizer state: for inference or fine-tuning from scratch) of parta2 checkpoint
@@ -142,12 +153,8 @@ def export_openpcdet(path: str | Path, out: str | Path) -> dict:
     """
     ckpt = load_checkpoint(path, for_inference=True)
     progress = ckpt.get("progress", {})
-    frame = ckpt["config"].get("model", {}).get("point_head", {}).get("part_frame", "box")
-    if frame != "box":
-        raise CheckpointError(
-            f"{path}: trained with model.point_head.part_frame={frame!r}; OpenPCDet's stage II "
-            "reads part locations in the box frame (part_frame 'box'), so its detections "
-            "from these weights would be wrong")
+    _check_part_frame(ckpt["config"].get("model", {}).get("point_head", {}).get("part_frame", "box"),
+                      path)
     try:
         state = to_openpcdet(ckpt["model"])
     except OpenPCDetKeyError as exc:

@@ -85,6 +85,7 @@ from parta2.engine.runlog import RunLock, RunLog, clean_stale_temporaries, forma
 from parta2.engine.sampler import SeededSampler, derive_seed
 from parta2.engine.threads import ThreadGovernor
 from parta2.errors import CheckpointError, ConfigError, Parta2Error
+from parta2.machine import apply_malloc_policy
 
 __all__ = [
     "TrainResult",
@@ -764,6 +765,7 @@ def train(
         max_steps: stop (with a checkpoint) once this many global steps are done.
         progress: show the tqdm bar and echo log lines.
     """
+    apply_malloc_policy()  # large tensors every step: reuse freed blocks (parta2.machine)
     trainer = _Trainer(cfg, Path(data_root), Path(run_dir), components or default_components(),
                        device, progress)
     try:

@@ -422,8 +422,10 @@ def part_location_targets(points: Tensor, boxes: Tensor, clamp: bool = False,
     ``frame="axis"`` takes the heading modulo pi, folded into ``[-pi/2, pi/2)``: the same
     cuboid, so x and y no longer tell front from back -- (1, ·, ·) is then the end whose
     outward axis points to LiDAR +x (of the two ends, the one with cos > 0; at exactly
-    +-pi/2 the end towards -y). For boxes that :func:`axis_flipped` marks, x and y are
-    ``1 -`` their ``"box"`` values; z is the same in both frames.
+    +-pi/2 the end towards -y). Computed as the ``"box"`` values with x and y turned to
+    ``1 -`` them where :func:`axis_flipped` marks the box, so the fold is the one stage II
+    applies (``parta2.model.roi_head.pool_rois``) to the last rounding step. The frame has a
+    seam: a car whose heading crosses +-pi/2 by a hair swaps its x and y ends.
 
     Args:
         points: (N, 3+C) points, LiDAR frame.
@@ -437,8 +439,9 @@ def part_location_targets(points: Tensor, boxes: Tensor, clamp: bool = False,
     _check_rows(boxes, points.shape[0], 7, fn, "boxes")
     if frame not in PART_FRAMES:
         raise ValueError(f"{fn}: frame must be one of {PART_FRAMES}, got {frame!r}")
-    if frame == "axis":
-        boxes = torch.cat([boxes[:, :6], limit_period(boxes[:, 6:7], 0.5, math.pi)], dim=1)
     local = points_to_box_frame(points, boxes)  # (N, 3)
     out = local / boxes[:, 3:6].clamp_min(_MIN_SIZE) + 0.5
+    if frame == "axis":
+        flip = axis_flipped(boxes[:, 6:7])  # (N, 1)
+        out = torch.cat([torch.where(flip, 1.0 - out[:, :2], out[:, :2]), out[:, 2:]], dim=1)
     return out.clamp(0, 1) if clamp else out

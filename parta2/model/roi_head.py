@@ -153,8 +153,9 @@ def pool_rois(points: PointOutputs, pool_boxes: Tensor, roi_batch: Tensor, batch
         part_frame: the frame of the predicted part locations (``point_head.part_frame``).
             With ``"axis"`` the pooled x and y of each RoI whose heading
             :func:`~parta2.geometry.axis_flipped` marks are turned into the RoI's own
-            direction (``1 -`` the cell's mean, over the points that carry a part
-            location), so that stage II always sees them in its RoI's frame.
+            direction: the cell's mean over its points of ``1 - x`` where the point's part
+            location is pooled (score at or above ``part_score_threshold``) and 0 where not,
+            as the box frame pools ``x``, so that stage II always sees them in its RoI's frame.
     """
     _check_sorted(roi_batch)
     if pooled_part not in ("part", "canonical_xyz", "lidar_xyz"):

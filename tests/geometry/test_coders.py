@@ -202,8 +202,16 @@ def test_axis_part_frame_ignores_the_front(device):
     torch.testing.assert_close(axis[:, :2], mirrored, atol=1e-9, rtol=0)
     torch.testing.assert_close(axis[:, 2], box_frame[:, 2], atol=1e-12, rtol=0)
     assert axis_flipped(edge).tolist() == [True, False, True, True, False]
-    # the folded heading is the box's own exactly when not flipped
-    folded = limit_period(boxes[:, 6], 0.5, math.pi)
-    assert torch.equal(axis_flipped(boxes[:, 6]), limit_period(folded - boxes[:, 6]).abs() > 1)
+    # the folded heading is the box's own exactly when not flipped (away from the fold, where
+    # the two can differ by one rounding step: the targets follow axis_flipped itself)
+    h = boxes[5:, 6]
+    folded = limit_period(h, 0.5, math.pi)
+    assert torch.equal(axis_flipped(h), limit_period(folded - h).abs() > 1)
+    # float32 at the demo's anchor rotation, a hair below pi/2: not flipped, and the axis
+    # targets equal the box frame's
+    near = torch.tensor([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 1.5707963]], dtype=torch.float32)
+    pt = torch.tensor([[0.3, 1.2, 0.1]])
+    assert not bool(axis_flipped(near[:, 6]))
+    assert torch.equal(part_location_targets(pt, near, frame="axis"), part_location_targets(pt, near))
     with pytest.raises(ValueError, match="frame"):
         part_location_targets(p, b, frame="heading")

@@ -11,8 +11,8 @@ import torch
 from opc_harness import CONFIGS, HERE, load_manifest, regenerate_weights
 
 from parta2.cli import main
-from parta2.engine.checkpoint import CheckpointError
-from parta2.engine.config import load_config
+from parta2.engine.checkpoint import CheckpointError, save_weights
+from parta2.engine.config import config_to_dict, load_config
 from parta2.engine.inference import Detector
 from parta2.engine.openpcdet import (
     export_openpcdet,
@@ -187,14 +187,21 @@ def test_convert_back_to_openpcdet_is_exact(tmp_path, weights, capsys):
                  "--set", "model.roi_head.score_threshold=0.3"]) == 2
 
 
-def test_axis_part_frame_weights_are_not_written_for_openpcdet(tmp_path, weights):
-    """OpenPCDet's stage II reads box-frame part locations: weights trained with
-    ``point_head.part_frame: axis`` are refused, naming the setting, not silently converted."""
+def test_axis_part_frame_weights_are_refused_both_ways(tmp_path, weights):
+    """OpenPCDet's part locations are in the box frame: its weights are not read into a model
+    with ``point_head.part_frame: axis``, and such weights are not written for OpenPCDet --
+    the setting is named, nothing is written."""
     src = tmp_path / "PartA2_free.pth"
     torch.save({"model_state": weights["free"]}, src)
     mid = tmp_path / "a2free_axis.pt"
     assert main(["convert", str(src), "--out", str(mid),
-                 "--set", "model.point_head.part_frame=axis"]) == 0
+                 "--set", "model.point_head.part_frame=axis"]) == 1
+    with pytest.raises(CheckpointError, match="part_frame='axis'"):
+        model_from_openpcdet(src, CONFIGS["free"], ["model.point_head.part_frame=axis"])
+    assert not mid.exists()
+    cfg = load_config(CONFIGS["free"], ["model.point_head.part_frame=axis"])
+    save_weights(mid, model=build_model(cfg.model, cfg.class_names), config=config_to_dict(cfg),
+                 class_names=cfg.class_names)
     with pytest.raises(CheckpointError, match="part_frame='axis'"):
         export_openpcdet(mid, tmp_path / "back.pth")
     assert main(["convert", "--to", "openpcdet", str(mid), "--out", str(tmp_path / "b.pth")]) == 1
