@@ -28,12 +28,10 @@
 #   - AdamW (weight decay 0.01 decoupled from the gradient, as OpenPCDet's adam_onecycle)
 #     instead of Adam with the same decay as an L2 term (rescaled by Adam per weight): with
 #     the L2 term stage II left its proposals worse than it found them in 720 steps.
-#   - part locations in the box frame with the heading taken modulo pi
-#     (point_head.part_frame: axis; the paper's are relative to the heading, front and all):
-#     on this world the direction is learnt late or not at all, and the paper's targets then
-#     leave x = y = 0.5 as the only answer. Three seeds of this recipe (Zen 5, the demo's
-#     dataset): Car 3D AP 53.1 / 55.7 / 49.3 against 41.8 / 55.9 / 48.6 with the paper's,
-#     part-location error x 0.21-0.22 against 0.29-0.31 (docs/synthetic-data.md);
+#   - the paper's part locations (point_head.part_frame: box). `axis` (the heading modulo pi)
+#     learns them on this world (part error x 0.21-0.23 against 0.29-0.31) but not more AP:
+#     53.1 / 55.7 / 49.3 and 34.4 (the first seed again with its targets rounded otherwise)
+#     against 41.8 / 55.9 / 48.6 (Zen 5, the demo's dataset; docs/synthetic-data.md);
 #   - each RoI pooled in a box 1.6 m longer, 0.8 m wider and 0.8 m taller than itself
 #     (roi_head.pool_extra_width; the paper pools in the RoI itself): stage II then sees the
 #     ground under the car and the points of a car sticking out of its proposal.
@@ -87,7 +85,6 @@ model:
     focal_alpha: 0.25
     focal_gamma: 2.0
     gt_extra_width: [0.2, 0.2, 0.2]      # OpenPCDet's ignore band (the paper: none)
-    part_frame: axis                     # heading modulo pi (the paper: box; see above)
   anchor_head:
     anchors:
       - {class_name: Car, size: [3.9, 1.6, 1.56], bottom_z: -1.78, rotations: [0.0, 1.5707963], matched_threshold: 0.6, unmatched_threshold: 0.45}

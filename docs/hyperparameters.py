@@ -109,9 +109,8 @@ ROWS = [
         demo="OpenPCDet's 0.2 m band, what the demo was measured with"),
     Row("part-location frame", "sec:part_formul (relative to the object's box, heading and all)",
         "box", "model.point_head.part_frame",
-        demo="axis: the heading modulo pi, so x and y do not depend on which end is the front "
-             "(3 seeds: 3D AP 53.1 / 55.7 / 49.3 against 41.8 / 55.9 / 48.6; "
-             "docs/synthetic-data.md)"),
+        why="`axis` (heading modulo pi) is an option: it learns the parts on the synthetic "
+            "world, not more AP (docs/synthetic-data.md)"),
     Row("part-location loss weight (BCE summed over x, y, z, / N_pos)", "eq. loss:bce, sec:train",
         1.0, "model.loss.part",
         why="OpenPCDet and mmdetection3d average over x, y, z (divide by 3 N_pos): "
