@@ -88,11 +88,19 @@ def apply_openmp_policy(environ: MutableMapping[str, str] | None = None) -> dict
 
 
 # glibc mallopt parameters (malloc.h)
-_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4
+_MALLOPT_CODES = {"M_TRIM_THRESHOLD": -1, "M_MMAP_MAX": -4}
 #: What :func:`apply_malloc_policy` asks of glibc: no ``mmap`` for large blocks, and keep up to
 #: 1 GiB of freed memory at the top of the heap.
 MALLOC_POLICY = {"M_MMAP_MAX": 0, "M_TRIM_THRESHOLD": 1 << 30}
 _applied_malloc: dict[str, int] | None = None
+
+
+def is_glibc() -> bool:
+    """Whether this process runs on glibc (whose malloc :func:`apply_malloc_policy` tunes)."""
+    try:
+        return (os.confstr("CS_GNU_LIBC_VERSION") or "").startswith("glibc")
+    except (AttributeError, ValueError, OSError):
+        return False
 
 
 def _allocator_preloaded(environ: MutableMapping[str, str]) -> bool:
@@ -132,11 +140,7 @@ def apply_malloc_policy(environ: MutableMapping[str, str] | None = None, *, mall
     if any(k.startswith("MALLOC_") for k in env) or "GLIBC_TUNABLES" in env or _allocator_preloaded(env):
         return {}
     if mallopt is None:
-        try:
-            libc = os.confstr("CS_GNU_LIBC_VERSION") or ""
-        except (AttributeError, ValueError, OSError):
-            libc = ""
-        if not libc.startswith("glibc"):
+        if not is_glibc():
             return {}
         try:
             import ctypes
@@ -144,8 +148,7 @@ def apply_malloc_policy(environ: MutableMapping[str, str] | None = None, *, mall
             mallopt = ctypes.CDLL(None).mallopt
         except (OSError, AttributeError):
             return {}
-    codes = {"M_MMAP_MAX": _M_MMAP_MAX, "M_TRIM_THRESHOLD": _M_TRIM_THRESHOLD}
-    done = {k: v for k, v in MALLOC_POLICY.items() if mallopt(codes[k], v) == 1}
+    done = {k: v for k, v in MALLOC_POLICY.items() if mallopt(_MALLOPT_CODES[k], v) == 1}
     if environ is None:
         _applied_malloc = done
     return done

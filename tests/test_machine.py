@@ -17,6 +17,7 @@ from parta2.machine import (
     apply_openmp_policy,
     cpu_flags,
     has_native_bf16,
+    is_glibc,
 )
 
 KEYS = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
@@ -120,11 +121,10 @@ print(min(faults() for _ in range(4)))
 
 def _glibc_without_huge_pages() -> bool:
     try:
-        libc = os.confstr("CS_GNU_LIBC_VERSION") or ""
         thp = open("/sys/kernel/mm/transparent_hugepage/enabled").read()
-    except (AttributeError, ValueError, OSError):
+    except OSError:
         return False
-    return libc.startswith("glibc") and "[always]" not in thp  # 2 MB pages: too few faults to tell
+    return is_glibc() and "[always]" not in thp  # 2 MB pages: too few faults to tell
 
 
 @pytest.mark.skipif(not _glibc_without_huge_pages(), reason="glibc malloc, 4 KiB pages")
