@@ -29,6 +29,8 @@ Layouts: sparse conv weights are ``(Cout, k, k, k, Cin)`` in both; OpenPCDet's R
 FCs are ``Conv1d`` ``(out, in, 1)``, parta2's ``Linear`` ``(out, in)``. The first shared FC
 reads the flattened ``(C, 12, 12, 12)`` RoI volume, channel-major; OpenPCDet concatenates
 ``[conv_rpn, conv_part]``, parta2 ``[part, sem]``, so its columns are swapped block-wise.
+parta2 stores that layer cell-major, ``(cells, C, out)`` (:class:`parta2.sparse.SparseFlattenLinear`,
+computed on the occupied cells), converted to and from the dense ``(out, C * cells)``.
 ``global_step`` (OpenPCDet's training counter) is dropped on the way in, 0 on the way out.
 
 Both directions are strict: every key of the target is filled from exactly one source key
@@ -44,11 +46,15 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
+from parta2.sparse import weight_from_dense, weight_to_dense
+
 __all__ = ["OpenPCDetKeyError", "to_openpcdet_key", "from_openpcdet", "to_openpcdet",
            "OPENPCDET_EXTRA_KEYS"]
 
 #: OpenPCDet state-dict entries with no parta2 counterpart.
 OPENPCDET_EXTRA_KEYS = ("global_step",)
+#: the first shared FC of stage II, the one with a layout of its own.
+FIRST_FC = "roi_head.shared_fc.0.weight"
 
 _BN_OR_CONV = {"conv": "0", "bn": "1"}
 
@@ -138,10 +144,17 @@ def _first_fc_layout(parta2_sd: Mapping[str, Tensor], source_is_parta2: bool) ->
         return int(parta2_sd[keys[-1]].shape[0]) if keys else None
 
     c_part, c_sem = width("part"), width("sem")
-    w = parta2_sd.get("roi_head.shared_fc.0.weight")
-    if c_part is None or c_sem is None or w is None or w.shape[-1] % (c_part + c_sem):
+    w = parta2_sd.get(FIRST_FC)
+    if c_part is None or c_sem is None or w is None:
         return None
-    cells = int(w.shape[-1]) // (c_part + c_sem)
+    if w.dim() == 3:  # parta2.sparse.SparseFlattenLinear: (cells, C, F)
+        if w.shape[1] != c_part + c_sem:
+            return None
+        cells = int(w.shape[0])
+    elif w.shape[-1] % (c_part + c_sem):
+        return None
+    else:
+        cells = int(w.shape[-1]) // (c_part + c_sem)
     # parta2 columns: [part | sem]; OpenPCDet: [rpn (= sem) | part]
     return (c_part, cells) if source_is_parta2 else (c_sem, cells)
 
@@ -178,8 +191,11 @@ def from_openpcdet(opc: Mapping[str, Tensor], template: Mapping[str, Tensor]) ->
         v = opc[name]
         if _is_fc_weight(name) and v.dim() == 3 and v.shape[-1] == 1:
             v = v[..., 0]
-        if key == "roi_head.shared_fc.0.weight" and layout is not None and v.dim() == 2:
-            v = _swap_blocks(v, *layout)
+        if key == FIRST_FC and v.dim() == 2:
+            if layout is not None:
+                v = _swap_blocks(v, *layout)
+            if template[key].dim() == 3:  # OpenPCDet's Conv1d on the dense flattening
+                v = weight_from_dense(v, int(template[key].shape[0]))
         want = tuple(template[key].shape)
         if tuple(v.shape) != want:
             shapes.append(f"{name} {tuple(opc[name].shape)} -> {key} {want}")
@@ -209,7 +225,9 @@ def to_openpcdet(sd: Mapping[str, Tensor]) -> dict[str, Tensor]:
             unmapped.append(key)
             continue
         v = sd[key]
-        if key == "roi_head.shared_fc.0.weight" and layout is not None:
+        if key == FIRST_FC and v.dim() == 3:
+            v = weight_to_dense(v)
+        if key == FIRST_FC and layout is not None:
             v = _swap_blocks(v, *layout)
         if _is_fc_weight(name) and v.dim() == 2:
             v = v.unsqueeze(-1)

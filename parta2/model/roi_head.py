@@ -239,12 +239,14 @@ class SparseAggregation(nn.Module):
         self.out_features = self.out_channels * math.prod(self.out_shape)
         self.empty_rois = cfg.empty_rois
 
-    def forward(self, pooled: PooledRoIs) -> Tensor:
-        """(R, F) flattened ``(R, C_out, X', Y', Z')`` volumes.
+    def forward(self, pooled: PooledRoIs) -> sp.SparseTensor:
+        """The R volumes (C_out, X', Y', Z') as a SparseTensor (batch index = RoI); the head's
+        first FC (:class:`parta2.sparse.SparseFlattenLinear`) flattens them, or ``.dense()``.
 
         Fewer than 3 occupied cells in the batch (``roi_head.empty_rois``): ``"zeros"`` gives
-        zero volumes when there is no site at all (or fewer than 2 in training, which
-        BatchNorm needs); ``"dummy_sites"`` convolves cell (0, 0, 0) of every RoI instead.
+        volumes without a site (all zero) when there is no site at all (or fewer than 2 in
+        training, which BatchNorm needs); ``"dummy_sites"`` convolves cell (0, 0, 0) of every
+        RoI instead.
         """
         occ = pooled.occupied
         r = occ.shape[0]
@@ -255,8 +257,9 @@ class SparseAggregation(nn.Module):
             idx = torch.zeros(r, 4, dtype=idx.dtype, device=idx.device)
             idx[:, 0] = torch.arange(r, device=idx.device)
         elif idx.shape[0] < (2 if self.training else 1):
-            zero = pooled.features.sum() * 0.0
-            return pooled.features.new_zeros(r, self.out_features) + zero
+            zero = pooled.features.sum() * 0.0  # keeps the output on the graph
+            return sp.SparseTensor(pooled.features.new_zeros(0, self.out_channels) + zero,
+                                   idx.new_zeros(0, 4, dtype=torch.int32), self.out_shape, r)
         at = tuple(idx.unbind(1))
         x_part = sp.SparseTensor(pooled.part[at], idx.int(), self.pool_size, r)
         x_sem = x_part.replace_feature(pooled.features[at])
@@ -264,8 +267,7 @@ class SparseAggregation(nn.Module):
         x = self.merge(p.replace_feature(torch.cat([p.features, s.features], dim=1)))
         if self.down is not None:
             x = self.down(x)
-        x = self.post(x)
-        return x.dense().reshape(r, -1)  # (R, C_out * X' * Y' * Z')
+        return self.post(x)
 
 
 class FCAggregation(nn.Module):
@@ -281,14 +283,19 @@ class FCAggregation(nn.Module):
 
 
 def _fc_stack(cin: int, widths: tuple[int, ...], dropout: float, dropout_after: str,
-              norm: bool = True) -> nn.Sequential:
+              norm: bool = True, sparse_input: tuple[int, tuple[int, int, int]] | None = None
+              ) -> nn.Sequential:
     """Linear (no bias) + BN1d + ReLU per width (``norm=False``: Linear with bias + ReLU);
     dropout after every layer but the last (``"between"``, OpenPCDet shared FC) or after the
-    first only (``"first"``, its branches)."""
+    first only (``"first"``, its branches). ``sparse_input`` (channels, grid): the first
+    Linear is a :class:`parta2.sparse.SparseFlattenLinear` taking the SparseTensor volumes."""
     layers: list[nn.Module] = []
     c = cin
     for k, w in enumerate(widths):
-        layers.append(nn.Linear(c, int(w), bias=not norm))
+        if k == 0 and sparse_input is not None:
+            layers.append(sp.SparseFlattenLinear(*sparse_input, int(w), bias=not norm))
+        else:
+            layers.append(nn.Linear(c, int(w), bias=not norm))
         if norm:
             layers.append(nn.BatchNorm1d(int(w)))
         layers.append(nn.ReLU())
@@ -325,16 +332,22 @@ class RoIHead(nn.Module):
         self.register_buffer("class_sizes", torch.tensor(class_sizes, dtype=torch.float32),
                              persistent=False)  # (K, 3)
         self.aggregation = aggregation
+        sparse_input = None
+        if isinstance(aggregation, SparseAggregation):
+            sparse_input = (aggregation.out_channels, aggregation.out_shape)
         self.shared_fc = _fc_stack(aggregation.out_features, tuple(cfg.shared_fc), cfg.dropout,
-                                   "between", cfg.fc_norm)
+                                   "between", cfg.fc_norm, sparse_input)
         c = int(cfg.shared_fc[-1]) if cfg.shared_fc else aggregation.out_features
         self.score_fc = _fc_stack(c, tuple(cfg.cls_fc), cfg.dropout, "first", cfg.fc_norm)
         self.box_fc = _fc_stack(c, tuple(cfg.reg_fc), cfg.dropout, "first", cfg.fc_norm)
         self.score_out = nn.Linear(int(cfg.cls_fc[-1]) if cfg.cls_fc else c, 1)
         self.box_out = nn.Linear(int(cfg.reg_fc[-1]) if cfg.reg_fc else c, 7)
         for m in self.modules():  # OpenPCDet init: xavier FCs, zero biases, small box output
-            if isinstance(m, nn.Linear):
-                nn.init.xavier_normal_(m.weight)
+            if isinstance(m, (nn.Linear, sp.SparseFlattenLinear)):
+                if isinstance(m, nn.Linear):
+                    nn.init.xavier_normal_(m.weight)
+                else:
+                    m.init_as_dense_(nn.init.xavier_normal_)
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
         nn.init.normal_(self.box_out.weight, mean=0.0, std=BOX_INIT_STD)
@@ -357,7 +370,10 @@ class RoIHead(nn.Module):
         """Score logits and residuals of R RoIs (R >= 1) sorted by frame."""
         pooled = pool_rois(points, self.pool_boxes(rois, roi_labels), roi_batch, batch_size,
                            self.cfg, self.pooled_part, self.part_frame)
-        x = self.shared_fc(self.aggregation(pooled))  # (R, 512)
+        x = self.aggregation(pooled)  # (R, F) or the SparseTensor volumes of SparseAggregation
+        if isinstance(x, sp.SparseTensor) and not self.cfg.shared_fc:
+            x = x.dense().reshape(x.batch_size, -1)
+        x = self.shared_fc(x)  # (R, 512)
         score = self.score_out(self.score_fc(x)).squeeze(1)  # (R,)
         deltas = self.box_out(self.box_fc(x))  # (R, 7)
         return RoIPredictions(score, deltas)

@@ -14,10 +14,13 @@
 * GEMM precision of the torch engine: a module's ``gemm_precision`` (``"float32"``, the
   default; ``"bfloat16"``; ``"auto"``: bf16 on CPUs with native bf16 dot products),
   :func:`set_gemm_precision` for every convolution of a model.
+* :class:`SparseFlattenLinear` -- ``nn.Linear`` on ``x.dense()`` flattened, computed on the
+  sites (one small GEMM per occupied cell; stage II's first FC).
 """
 
 from .backend import get_backend, set_backend, set_gemm_precision, spconv_available, use_backend
 from .convert import convert_spconv_state_dict
+from .flatten_linear import SparseFlattenLinear, sparse_flatten_linear, weight_from_dense, weight_to_dense
 from .modules import (
     SparseConv3d,
     SparseInverseConv3d,
@@ -36,6 +39,10 @@ __all__ = [
     "SparseInverseConv3d",
     "SparseMaxPool3d",
     "SparseSequential",
+    "SparseFlattenLinear",
+    "sparse_flatten_linear",
+    "weight_from_dense",
+    "weight_to_dense",
     "convert_spconv_state_dict",
     "set_backend",
     "get_backend",

@@ -57,7 +57,7 @@ def test_train_and_eval_both_variants(variant):
     assert isinstance(model.roi_head, RoIHead)
     assert isinstance(model.roi_head.aggregation, SparseAggregation)
     assert model.roi_head.aggregation.out_features == 256 * 7 ** 3
-    assert model.roi_head.shared_fc[0].weight.shape == (512, 256 * 7 ** 3)
+    assert model.roi_head.shared_fc[0].weight.shape == (7 ** 3, 256, 512)  # cell-major
     assert len(model.roi_head.shared_fc) == 3 * 3 + 2  # (Linear, BN, ReLU) x 3 + 2 dropouts
     losses = train_step(model, tiny_batch(training=True))
     assert set(losses.terms()) == STAGE_ONE_TERMS[variant] | ROI_TERMS

@@ -22,6 +22,7 @@ from parta2.engine.openpcdet import (
 )
 from parta2.model.builder import build_model
 from parta2.model.openpcdet import OpenPCDetKeyError, from_openpcdet, to_openpcdet
+from parta2.sparse import weight_to_dense
 
 VARIANTS = ["anchor", "free"]
 
@@ -60,8 +61,13 @@ def test_first_shared_fc_columns_follow_the_concatenation(weights):
     """OpenPCDet's first FC reads [conv_rpn | conv_part] (64 channels x 12^3 cells each); parta2's
     [part | sem]: the part block of parta2's weight is OpenPCDet's second block."""
     opc = weights["anchor"]["roi_head.shared_fc_layer.0.weight"][..., 0]  # (256, 221184)
-    ours = from_openpcdet(weights["anchor"], _template("anchor"))["roi_head.shared_fc.0.weight"]
+    stored = from_openpcdet(weights["anchor"], _template("anchor"))["roi_head.shared_fc.0.weight"]
     cells = 12 ** 3
+    assert stored.shape == (cells, 128, 256)  # cell-major (parta2.sparse.SparseFlattenLinear)
+    # input (channel c, cell k) of parta2 is OpenPCDet's column (64 + c) * cells + k for c < 64
+    for k, c, o in ((0, 0, 0), (5, 3, 7), (cells - 1, 63, 255), (100, 64, 1), (cells - 1, 127, 9)):
+        assert stored[k, c, o] == opc[o, ((c + 64) % 128) * cells + k]
+    ours = weight_to_dense(stored)
     assert torch.equal(ours[:, : 64 * cells], opc[:, 64 * cells:])
     assert torch.equal(ours[:, 64 * cells:], opc[:, : 64 * cells])
 

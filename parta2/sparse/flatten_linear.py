@@ -1,0 +1,205 @@
+"""A linear layer on the flattened dense volume of a :class:`SparseTensor`, computed on its sites.
+
+Stage II of Part-A² flattens every RoI's (C, 7, 7, 7) volume and feeds it to a fully
+connected layer (paper §3.4): a (R, C·343) @ (C·343, F) GEMM whose input is mostly zeros
+(about 14 % of the cells are occupied on a trained demo model), and whose weight gradient
+writes the whole C·343 × F matrix from that mostly-zero input. Summed over the occupied
+sites instead, the same layer is one small GEMM per occupied cell::
+
+    y[b] = bias + sum over sites i of frame b:  features[i] @ weight[cell(i)]
+
+with ``weight`` stored cell-major, (K, C, F), K = D·H·W, so that ``weight[k]`` is one
+contiguous (C, F) matrix for the forward, the input gradient and the weight gradient alike.
+``weight[k, c]`` is the row of input ``(c, cell k)``; the channel-major flattening of
+``x.dense()`` (``(B, C, D, H, W).reshape(B, -1)``, column ``c·K + k``, what a plain
+``nn.Linear`` after ``dense()`` sees) is converted by :func:`weight_from_dense` /
+:func:`weight_to_dense`, and old checkpoints that stored such an ``nn.Linear`` load as they
+are (:meth:`SparseFlattenLinear._load_from_state_dict`).
+
+The site path runs on CPU tensors (one GEMM per occupied cell is cheaper than the dense
+GEMM there: benchmarks/RESULTS.md); on other devices and under graph capture the layer is
+the dense GEMM of the same weight, ``x.dense(channels_first=False).reshape(B, K·C) @
+weight.reshape(K·C, F)`` (no copy of the weight). Both give the same result up to float
+rounding. Unlike the convolutions of this package, the site path is *not* bitwise the same
+for every thread count: its GEMMs have as many rows as a cell has sites, and MKL rounds
+GEMMs of 5-11 rows differently on 1 and 2 threads (measured on AMD Zen 5) -- as the dense
+GEMM it replaces, whose 87 808-long reductions MKL splits between threads.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from parta2.capture import capturing
+
+from .functional import MAX_REDUCTION
+from .tensor import SparseTensor
+
+__all__ = ["SparseFlattenLinear", "sparse_flatten_linear", "weight_from_dense", "weight_to_dense"]
+
+
+def weight_from_dense(dense: Tensor, cells: int) -> Tensor:
+    """An ``nn.Linear`` weight (F, C·K) on the channel-major flattening -> (K, C, F) contiguous."""
+    f, ck = dense.shape
+    if ck % cells:
+        raise ValueError(f"weight_from_dense: {ck} input columns are not a multiple of {cells} cells")
+    return dense.reshape(f, ck // cells, cells).permute(2, 1, 0).contiguous()
+
+
+def weight_to_dense(weight: Tensor) -> Tensor:
+    """(K, C, F) -> the ``nn.Linear`` weight (F, C·K) on the channel-major flattening."""
+    k, c, f = weight.shape
+    return weight.permute(2, 1, 0).reshape(f, c * k).contiguous()
+
+
+def _mm_into(a: Tensor, b: Tensor, out: Tensor) -> None:
+    """``out = a @ b`` with reductions of at most MAX_REDUCTION per call, summed in order."""
+    red = a.shape[1]
+    torch.mm(a[:, :MAX_REDUCTION], b[:MAX_REDUCTION], out=out)
+    for s in range(MAX_REDUCTION, red, MAX_REDUCTION):
+        out.addmm_(a[:, s:s + MAX_REDUCTION], b[s:s + MAX_REDUCTION])
+
+
+class _SiteLinearFunction(torch.autograd.Function):
+    """Sites sorted by cell; ``counts[k]`` sites in cell k (a Python list)."""
+
+    @staticmethod
+    def forward(ctx, features: Tensor, weight: Tensor, bias: Tensor | None, frame: Tensor,
+                counts: list[int], batch_size: int):
+        with torch.autocast(features.device.type, enabled=False):
+            x = features.to(weight.dtype).contiguous()
+            per_site = x.new_empty(x.shape[0], weight.shape[2])
+            start = 0
+            for k, n in enumerate(counts):
+                if n:
+                    _mm_into(x[start:start + n], weight[k], per_site[start:start + n])
+                    start += n
+            out = x.new_zeros(batch_size, weight.shape[2])
+            if bias is not None:
+                out += bias
+            out.index_add_(0, frame, per_site)
+        ctx.counts = counts
+        ctx.has_bias = bias is not None
+        ctx.save_for_backward(x, weight, frame)
+        return out.to(features.dtype)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        x, weight, frame = ctx.saved_tensors
+        need_x, need_w, need_b = ctx.needs_input_grad[:3]
+        with torch.autocast(grad_out.device.type, enabled=False):
+            g = grad_out.to(weight.dtype).contiguous().index_select(0, frame)  # (N, F) per site
+            dx = x.new_empty(x.shape) if need_x else None
+            dw = torch.empty_like(weight) if need_w else None
+            start = 0
+            for k, n in enumerate(ctx.counts):
+                if not n:
+                    if need_w:
+                        dw[k].zero_()
+                    continue
+                gk = g[start:start + n]
+                if need_x:
+                    _mm_into(gk, weight[k].t(), dx[start:start + n])
+                if need_w:
+                    _mm_into(x[start:start + n].t(), gk, dw[k])
+                start += n
+            db = None
+            if need_b and ctx.has_bias:
+                db = grad_out.to(weight.dtype).sum(0)
+        return dx, dw, db, None, None, None
+
+
+def sparse_flatten_linear(x: SparseTensor, weight: Tensor, bias: Tensor | None = None,
+                          sites: bool | None = None) -> Tensor:
+    """``bias + weight · flatten(x.dense()[b])`` for every frame b: (B, F).
+
+    Args:
+        x: features (N, C) on unique sites (N, 4) ``[b, z, y, x]`` of a (D, H, W) grid.
+        weight: (K, C, F) cell-major, K = D·H·W (module docstring).
+        bias: (F,) or None.
+        sites: the site path (True) or the dense GEMM (False); None: the site path for CPU
+            tensors outside graph capture.
+    """
+    k, c, f = weight.shape
+    cells = math.prod(x.spatial_shape)
+    if k != cells or x.features.shape[1] != c:
+        raise ValueError(f"sparse_flatten_linear: weight {tuple(weight.shape)} does not fit a "
+                         f"{tuple(x.spatial_shape)} grid of {x.features.shape[1]} channels")
+    if sites is None:
+        sites = x.features.device.type == "cpu" and not capturing()
+    if not sites:
+        dense = x.dense(channels_first=False).reshape(x.batch_size, k * c)
+        y = dense.to(weight.dtype) @ weight.reshape(k * c, f)
+        return (y if bias is None else y + bias).to(x.features.dtype)
+    idx = x.indices.long()
+    d, h, w = x.spatial_shape
+    cell = (idx[:, 1] * h + idx[:, 2]) * w + idx[:, 3]
+    order = torch.argsort(cell, stable=True)
+    counts = torch.bincount(cell, minlength=k).tolist()
+    return _SiteLinearFunction.apply(x.features[order], weight, bias, idx[order, 0], counts,
+                                     x.batch_size)
+
+
+class SparseFlattenLinear(nn.Module):
+    """``nn.Linear(C·D·H·W, F)`` after ``x.dense()``, computed on the sites (module docstring).
+
+    Args:
+        channels: C, the input's feature channels.
+        spatial_shape: (D, H, W) of the input grid.
+        out_features: F.
+        bias: learn an additive bias (as ``nn.Linear``).
+
+    ``weight`` is (K, C, F), K = D·H·W. :meth:`reset_parameters` draws ``nn.Linear``'s
+    default init for C·K inputs; :meth:`init_as_dense_` applies any ``nn.init`` function to
+    the equivalent ``nn.Linear`` weight (fan-in and fan-out are those of the dense layer).
+    """
+
+    def __init__(self, channels: int, spatial_shape: tuple[int, int, int], out_features: int,
+                 bias: bool = True):
+        super().__init__()
+        self.channels = int(channels)
+        self.spatial_shape = tuple(int(n) for n in spatial_shape)
+        self.cells = math.prod(self.spatial_shape)
+        self.in_features = self.channels * self.cells
+        self.out_features = int(out_features)
+        self.weight = nn.Parameter(torch.empty(self.cells, self.channels, self.out_features))
+        self.bias = nn.Parameter(torch.empty(self.out_features)) if bias else None
+        #: the site path (True), the dense GEMM (False), or by device (None: sites on CPU).
+        self.sites: bool | None = None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        bound = 1.0 / math.sqrt(self.in_features)
+        nn.init.uniform_(self.weight, -bound, bound)  # nn.Linear's bounds for the same fan-in
+        if self.bias is not None:
+            nn.init.uniform_(self.bias, -bound, bound)
+
+    @torch.no_grad()
+    def init_as_dense_(self, init_fn) -> None:
+        """``init_fn`` (e.g. ``nn.init.xavier_normal_``) on a (F, C·K) ``nn.Linear`` weight,
+        stored cell-major: the same numbers as that ``nn.Linear`` would get."""
+        dense = self.weight.new_empty(self.out_features, self.in_features)
+        init_fn(dense)
+        self.weight.copy_(weight_from_dense(dense, self.cells))
+
+    def forward(self, x: SparseTensor) -> Tensor:
+        """(B, F) for the B frames of ``x``."""
+        return sparse_flatten_linear(x, self.weight, self.bias, self.sites)
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs):
+        # An nn.Linear weight (F, C·K) on the dense flattening (checkpoints before this layer).
+        key = prefix + "weight"
+        w = state_dict.get(key)
+        if isinstance(w, Tensor) and tuple(w.shape) == (self.out_features, self.in_features):
+            state_dict[key] = weight_from_dense(w, self.cells)
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
+
+    def extra_repr(self) -> str:
+        return (f"channels={self.channels}, spatial_shape={self.spatial_shape}, "
+                f"out_features={self.out_features}, bias={self.bias is not None}")
