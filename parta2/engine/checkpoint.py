@@ -67,6 +67,7 @@ import torch
 from torch import nn
 
 from parta2.errors import CheckpointError
+from parta2.sparse import upgrade_model_state
 from parta2.version import __version__
 
 __all__ = [
@@ -414,8 +415,8 @@ def load_model_state(model: nn.Module, ckpt: dict, source: str | Path = "checkpo
         CheckpointError: keys missing or unexpected, or tensor shapes differ —
             the message lists (the first few of) them.
     """
-    state = ckpt["model"]
     target = unwrap_model(model)
+    state = upgrade_model_state(target, ckpt["model"])  # layouts changed since it was written
     own = target.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))

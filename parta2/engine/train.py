@@ -84,6 +84,7 @@ from parta2.engine.precise_bn import bn_layers, update_bn_stats
 from parta2.engine.runlog import RunLock, RunLog, clean_stale_temporaries, format_bytes
 from parta2.engine.sampler import SeededSampler, derive_seed
 from parta2.engine.threads import ThreadGovernor
+from parta2.sparse import upgrade_optimizer_state
 from parta2.errors import CheckpointError, ConfigError, Parta2Error
 from parta2.machine import apply_malloc_policy
 
@@ -399,7 +400,8 @@ class _Trainer:
                           "uninterrupted one): " + "; ".join(diff[:8]))
         load_model_state(self.model, ckpt, source=path)
         try:
-            self.optimizer.load_state_dict(ckpt["optimizer"])
+            self.optimizer.load_state_dict(
+                upgrade_optimizer_state(unwrap_model(self.model), self.optimizer, ckpt["optimizer"]))
             self.scheduler.load_state_dict(ckpt["scheduler"])
             if self.scaler is not None and ckpt.get("scaler"):
                 self.scaler.load_state_dict(ckpt["scaler"])

@@ -20,7 +20,14 @@
 
 from .backend import get_backend, set_backend, set_gemm_precision, spconv_available, use_backend
 from .convert import convert_spconv_state_dict
-from .flatten_linear import SparseFlattenLinear, sparse_flatten_linear, weight_from_dense, weight_to_dense
+from .flatten_linear import (
+    SparseFlattenLinear,
+    sparse_flatten_linear,
+    upgrade_model_state,
+    upgrade_optimizer_state,
+    weight_from_dense,
+    weight_to_dense,
+)
 from .modules import (
     SparseConv3d,
     SparseInverseConv3d,
@@ -43,6 +50,8 @@ __all__ = [
     "sparse_flatten_linear",
     "weight_from_dense",
     "weight_to_dense",
+    "upgrade_model_state",
+    "upgrade_optimizer_state",
     "convert_spconv_state_dict",
     "set_backend",
     "get_backend",

@@ -38,7 +38,8 @@ from parta2.capture import capturing
 from .functional import MAX_REDUCTION
 from .tensor import SparseTensor
 
-__all__ = ["SparseFlattenLinear", "sparse_flatten_linear", "weight_from_dense", "weight_to_dense"]
+__all__ = ["SparseFlattenLinear", "sparse_flatten_linear", "weight_from_dense", "weight_to_dense",
+           "upgrade_model_state", "upgrade_optimizer_state"]
 
 
 def weight_from_dense(dense: Tensor, cells: int) -> Tensor:
@@ -190,16 +191,49 @@ class SparseFlattenLinear(nn.Module):
         """(B, F) for the B frames of ``x``."""
         return sparse_flatten_linear(x, self.weight, self.bias, self.sites)
 
+    def upgrade_weight(self, tensor):
+        """A tensor shaped like the equivalent ``nn.Linear`` weight (F, C·K) -- a checkpoint
+        written before this layer, or its optimiser moments -- in this layer's (K, C, F)
+        layout; anything else unchanged."""
+        if isinstance(tensor, Tensor) and tuple(tensor.shape) == (self.out_features, self.in_features):
+            return weight_from_dense(tensor, self.cells)
+        return tensor
+
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
                               unexpected_keys, error_msgs):
-        # An nn.Linear weight (F, C·K) on the dense flattening (checkpoints before this layer).
         key = prefix + "weight"
-        w = state_dict.get(key)
-        if isinstance(w, Tensor) and tuple(w.shape) == (self.out_features, self.in_features):
-            state_dict[key] = weight_from_dense(w, self.cells)
+        if key in state_dict:
+            state_dict[key] = self.upgrade_weight(state_dict[key])
         super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
                                       unexpected_keys, error_msgs)
 
     def extra_repr(self) -> str:
         return (f"channels={self.channels}, spatial_shape={self.spatial_shape}, "
                 f"out_features={self.out_features}, bias={self.bias is not None}")
+
+
+def upgrade_model_state(model: nn.Module, state: dict) -> dict:
+    """``state`` (a ``model.state_dict()`` as saved) with the weight of every
+    :class:`SparseFlattenLinear` of ``model`` that was saved as an ``nn.Linear`` weight in the
+    cell-major layout (a new dict; the tensors of other keys are shared)."""
+    out = dict(state)
+    for name, m in model.named_modules():
+        key = f"{name}.weight" if name else "weight"
+        if isinstance(m, SparseFlattenLinear) and key in out:
+            out[key] = m.upgrade_weight(out[key])
+    return out
+
+
+def upgrade_optimizer_state(model: nn.Module, optimizer: torch.optim.Optimizer, state: dict) -> dict:
+    """An ``optimizer.state_dict()`` saved before ``model``'s :class:`SparseFlattenLinear`
+    layers took their cell-major weight: the per-weight tensors (Adam's moments, momentum)
+    of those weights in the new layout, so that training resumes exactly (a permutation).
+    ``optimizer`` is the live one, whose parameter order numbers the saved state."""
+    layers = {id(m.weight): m for m in model.modules() if isinstance(m, SparseFlattenLinear)}
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    per_param = dict(state.get("state", {}))
+    for i, p in enumerate(params):
+        layer = layers.get(id(p))
+        if layer is not None and i in per_param:
+            per_param[i] = {k: layer.upgrade_weight(v) for k, v in per_param[i].items()}
+    return {**state, "state": per_param}

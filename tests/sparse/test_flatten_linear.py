@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -124,3 +126,50 @@ def test_a_weight_of_another_grid_is_refused():
         sparse_flatten_linear(x, torch.zeros(9, 3, 2, dtype=torch.float64))
     with pytest.raises(ValueError, match="not a multiple of 7 cells"):
         weight_from_dense(torch.zeros(2, 15), 7)
+
+
+class _Head(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.fc = SparseFlattenLinear(3, (2, 2, 3), 4, bias=False)
+        self.out = nn.Linear(4, 1)
+
+    def forward(self, x):
+        return self.out(torch.relu(self.fc(x))).sum()
+
+
+def _adamw_step(model, opt, x):
+    opt.zero_grad()
+    model(x).backward()
+    opt.step()
+
+
+def test_a_checkpoint_of_the_dense_layout_loads_and_resumes_exactly():
+    """A model and AdamW state saved while the layer was an ``nn.Linear`` (F, C·K): the weight
+    through ``load_model_state`` and the moments through ``upgrade_optimizer_state`` continue
+    bitwise as the run that never changed layout."""
+    from parta2.engine.checkpoint import load_model_state
+    from parta2.sparse import upgrade_optimizer_state
+
+    xs = [random_sparse((2, 2, 3), 2, 0.5, 3, torch.float32, seed=s) for s in range(3)]
+    torch.manual_seed(0)
+    model = _Head()
+    opt = torch.optim.AdamW(model.parameters(), lr=0.01)
+    for x in xs[:2]:
+        _adamw_step(model, opt, x)
+    saved_model, saved_opt = copy.deepcopy(model.state_dict()), copy.deepcopy(opt.state_dict())
+    legacy_model = {**saved_model, "fc.weight": weight_to_dense(saved_model["fc.weight"])}
+    legacy_opt = {**saved_opt, "state": {i: {k: weight_to_dense(v) if v.dim() == 3 else v
+                                             for k, v in st.items()}
+                                         for i, st in saved_opt["state"].items()}}
+    assert legacy_model["fc.weight"].shape == (4, 36)
+    assert any(v.shape == (4, 36) for st in legacy_opt["state"].values() for v in st.values())
+
+    resumed = _Head()
+    load_model_state(resumed, {"model": legacy_model})
+    opt2 = torch.optim.AdamW(resumed.parameters(), lr=0.01)
+    opt2.load_state_dict(upgrade_optimizer_state(resumed, opt2, legacy_opt))
+    _adamw_step(model, opt, xs[2])
+    _adamw_step(resumed, opt2, xs[2])
+    for (name, a), b in zip(model.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), name
