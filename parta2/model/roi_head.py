@@ -346,8 +346,8 @@ class RoIHead(nn.Module):
             if isinstance(m, (nn.Linear, sp.SparseFlattenLinear)):
                 if isinstance(m, nn.Linear):
                     nn.init.xavier_normal_(m.weight)
-                else:
-                    m.init_as_dense_(nn.init.xavier_normal_)
+                else:  # the fans of the (F, C·K) Linear it computes, not of its 3-D weight
+                    nn.init.normal_(m.weight, std=math.sqrt(2.0 / (m.in_features + m.out_features)))
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
         nn.init.normal_(self.box_out.weight, mean=0.0, std=BOX_INIT_STD)

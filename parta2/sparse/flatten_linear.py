@@ -28,6 +28,7 @@ GEMM it replaces, whose 87 808-long reductions MKL splits between threads.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -56,6 +57,26 @@ def weight_to_dense(weight: Tensor) -> Tensor:
     return weight.permute(2, 1, 0).reshape(f, c * k).contiguous()
 
 
+#: Intra-op threads of the site path on the CPU (``None``: torch's setting). Its GEMMs have
+#: about ten rows: waking a second (passively waiting) thread for each cost more than it
+#: saved -- the demo layer's forward took 64 ms on 2 threads and 18 on 1 (AMD Zen 5,
+#: benchmarks/bench_flatten_linear.py).
+SITE_THREADS: int | None = 1
+
+
+@contextlib.contextmanager
+def _site_threads(device: torch.device):
+    n = torch.get_num_threads()
+    if SITE_THREADS is None or device.type != "cpu" or n <= SITE_THREADS:
+        yield
+        return
+    torch.set_num_threads(SITE_THREADS)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
 def _mm_into(a: Tensor, b: Tensor, out: Tensor) -> None:
     """``out = a @ b`` with reductions of at most MAX_REDUCTION per call, summed in order."""
     red = a.shape[1]
@@ -70,7 +91,7 @@ class _SiteLinearFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, features: Tensor, weight: Tensor, bias: Tensor | None, frame: Tensor,
                 counts: list[int], batch_size: int):
-        with torch.autocast(features.device.type, enabled=False):
+        with torch.autocast(features.device.type, enabled=False), _site_threads(features.device):
             x = features.to(weight.dtype).contiguous()
             per_site = x.new_empty(x.shape[0], weight.shape[2])
             start = 0
@@ -92,7 +113,7 @@ class _SiteLinearFunction(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor):
         x, weight, frame = ctx.saved_tensors
         need_x, need_w, need_b = ctx.needs_input_grad[:3]
-        with torch.autocast(grad_out.device.type, enabled=False):
+        with torch.autocast(grad_out.device.type, enabled=False), _site_threads(grad_out.device):
             g = grad_out.to(weight.dtype).contiguous().index_select(0, frame)  # (N, F) per site
             dx = x.new_empty(x.shape) if need_x else None
             dw = torch.empty_like(weight) if need_w else None
@@ -155,8 +176,8 @@ class SparseFlattenLinear(nn.Module):
         bias: learn an additive bias (as ``nn.Linear``).
 
     ``weight`` is (K, C, F), K = D·H·W. :meth:`reset_parameters` draws ``nn.Linear``'s
-    default init for C·K inputs; :meth:`init_as_dense_` applies any ``nn.init`` function to
-    the equivalent ``nn.Linear`` weight (fan-in and fan-out are those of the dense layer).
+    default init for C·K inputs. ``nn.init``'s fan-based inits would read the wrong fans
+    from the 3-D shape: use :attr:`in_features` (C·K) and :attr:`out_features` (F).
     """
 
     def __init__(self, channels: int, spatial_shape: tuple[int, int, int], out_features: int,
@@ -178,14 +199,6 @@ class SparseFlattenLinear(nn.Module):
         nn.init.uniform_(self.weight, -bound, bound)  # nn.Linear's bounds for the same fan-in
         if self.bias is not None:
             nn.init.uniform_(self.bias, -bound, bound)
-
-    @torch.no_grad()
-    def init_as_dense_(self, init_fn) -> None:
-        """``init_fn`` (e.g. ``nn.init.xavier_normal_``) on a (F, C·K) ``nn.Linear`` weight,
-        stored cell-major: the same numbers as that ``nn.Linear`` would get."""
-        dense = self.weight.new_empty(self.out_features, self.in_features)
-        init_fn(dense)
-        self.weight.copy_(weight_from_dense(dense, self.cells))
 
     def forward(self, x: SparseTensor) -> Tensor:
         """(B, F) for the B frames of ``x``."""

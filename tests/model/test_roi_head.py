@@ -57,7 +57,10 @@ def test_train_and_eval_both_variants(variant):
     assert isinstance(model.roi_head, RoIHead)
     assert isinstance(model.roi_head.aggregation, SparseAggregation)
     assert model.roi_head.aggregation.out_features == 256 * 7 ** 3
-    assert model.roi_head.shared_fc[0].weight.shape == (7 ** 3, 256, 512)  # cell-major
+    first = model.roi_head.shared_fc[0].weight
+    assert first.shape == (7 ** 3, 256, 512)  # cell-major
+    # Xavier-normal with the fans of the (512, 256 * 343) Linear it computes
+    assert abs(first.std().item() / math.sqrt(2 / (256 * 343 + 512)) - 1) < 0.01
     assert len(model.roi_head.shared_fc) == 3 * 3 + 2  # (Linear, BN, ReLU) x 3 + 2 dropouts
     losses = train_step(model, tiny_batch(training=True))
     assert set(losses.terms()) == STAGE_ONE_TERMS[variant] | ROI_TERMS

@@ -99,9 +99,9 @@ def test_wide_reductions_split_in_order():
         torch.testing.assert_close(g, e, rtol=1e-11, atol=1e-11)
 
 
-def test_module_loads_an_nn_linear_weight_and_inits_as_it():
+def test_module_loads_an_nn_linear_weight():
     """Checkpoints of a plain ``nn.Linear`` after ``dense()`` load into the layer unchanged in
-    function; ``init_as_dense_`` draws the numbers that ``nn.Linear`` would get."""
+    function."""
     shape, c, f = (2, 3, 4), 5, 6
     linear = nn.Linear(c * 24, f).double()
     layer = SparseFlattenLinear(c, shape, f).double()
@@ -110,14 +110,6 @@ def test_module_loads_an_nn_linear_weight_and_inits_as_it():
     torch.testing.assert_close(layer(x), linear(x.dense().reshape(4, -1)), rtol=1e-12, atol=1e-12)
     assert torch.equal(weight_to_dense(layer.weight.detach()), linear.weight.detach())
     assert torch.equal(weight_from_dense(linear.weight.detach(), 24), layer.weight.detach())
-
-    torch.manual_seed(0)
-    dense = torch.empty(f, c * 24)
-    nn.init.xavier_normal_(dense)
-    layer = SparseFlattenLinear(c, shape, f)
-    torch.manual_seed(0)
-    layer.init_as_dense_(nn.init.xavier_normal_)
-    assert torch.equal(weight_to_dense(layer.weight.detach()), dense)
 
 
 def test_a_weight_of_another_grid_is_refused():
