@@ -25,7 +25,10 @@ noisy (and torch with 2 threads on 2 busy cores can be slower than with 1).
 
 Usage: ``python benchmarks/bench_detector.py [--config CFG] [--frames 3] [--steps 3]
 [--threads 1 2] [--set key=value ...]`` (``--steps 0``: inference only; ``--config
-configs/openpcdet_parta2_kitti.yaml``: OpenPCDet's architecture, docs/openpcdet.md).
+configs/openpcdet_parta2_kitti.yaml``: OpenPCDet's architecture, docs/openpcdet.md;
+``--checkpoint CKPT``: a trained model and its run config instead of random weights, e.g.
+``parta2 demo``'s ``last.pt``: then stage II works on RoIs that sit on the simulated cars,
+as it does in use; random weights leave most RoI volumes nearly empty).
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ import torch  # noqa: E402
 from parta2.data.dataset import KittiDataset  # noqa: E402
 from parta2.data.pipeline import collate  # noqa: E402
 from parta2.data.synthetic import generate_dataset  # noqa: E402
+from parta2.engine.build import model_from_checkpoint  # noqa: E402
 from parta2.engine.config import load_config  # noqa: E402
 from parta2.engine.train import build_optimizer  # noqa: E402
 from parta2.model import roi_head as roi_head_mod  # noqa: E402
@@ -180,15 +184,21 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--steps", type=int, default=2, help="timed training steps")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--config", default=str(CONFIG), help="run config (default: the paper's)")
+    ap.add_argument("--checkpoint", help="trained weights and their config (overrides --config)")
     ap.add_argument("--device", default="cpu", help="cpu or cuda (the timings synchronise)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override, e.g. model.rpn.bf16_autocast=true")
     args = ap.parse_args(argv or [])
-    cfg = load_config(args.config, args.set)
-    cfg.data.sampler.enabled = False
-    torch.manual_seed(0)
     device = torch.device(args.device)
-    model = build_model(cfg.model, cfg.data.classes).to(device)
+    if args.checkpoint:
+        if args.set:
+            ap.error("--set applies to --config, not to a --checkpoint's config")
+        model, cfg = model_from_checkpoint(args.checkpoint, device)
+    else:
+        cfg = load_config(args.config, args.set)
+        torch.manual_seed(0)
+        model = build_model(cfg.model, cfg.data.classes).to(device)
+    cfg.data.sampler.enabled = False
     timer = instrument(model)
     n_params = sum(p.numel() for p in model.parameters())
     n_stage2 = sum(p.numel() for p in model.roi_head.parameters())
