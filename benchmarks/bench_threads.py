@@ -1,6 +1,7 @@
 """Benchmark: the thread policy of the default settings, quiet and beside a busy neighbour.
 
     .venv/bin/python benchmarks/bench_threads.py [--rounds 3] [--frames 5] [--json OUT]
+                                                 [--gemm float32|bfloat16]
 
 Workload: bench_sparse's Part-A² UNet (~18 000 voxels of a simulated KITTI-like scan), one
 "frame" = a forward (eval, ``no_grad``) or a forward + backward (train mode), as a
@@ -18,6 +19,9 @@ stands for the same). Every (load, policy) pair runs once per round, rounds inte
 so that the host's drift falls on all alike; each figure is the median over rounds of the
 child's median ms per frame (after 3 warm-up frames, which also give the governor its
 first window). The governed rows give the share of frames it ran on 1 thread.
+``--gemm bfloat16``: the convolutions with bf16 GEMMs (``set_gemm_precision``), which run on
+one thread whatever torch's count (``parta2.sparse.functional.BF16_THREADS``), and a fourth
+policy, ``2t, bf16 on 2``: 2 fixed threads with that cap lifted (the engine before it).
 ``main()`` returns the figures.
 """
 
@@ -38,21 +42,27 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(ROOT))
 
 POLICIES = ("1 thread", "2 threads", "governed")
+UNCAPPED = "2t, bf16 on 2"
 LOADS = ("quiet", "busy")
 SPIN = "import time\nt = time.time()\nwhile time.time() - t < {s}: pass\n"
 
 
-def child(policy: str, frames: int, backward: bool) -> dict:
+def child(policy: str, frames: int, backward: bool, gemm: str = "float32") -> dict:
     import torch
     from bench_sparse import _lib, build_unet, simulate_scan, voxelize
 
+    import parta2.sparse.functional as sparse_functional
     from parta2.engine.threads import ThreadGovernor
+    from parta2.sparse import set_gemm_precision
 
     torch.set_num_threads(1 if policy == "1 thread" else 2)
+    if policy == UNCAPPED:
+        sparse_functional.BF16_THREADS = None
     torch.manual_seed(0)
     lib = _lib("torch")
     feats, idx = voxelize(simulate_scan())
     net = build_unet(lib)
+    set_gemm_precision(net, gemm)
     governor = ThreadGovernor(enabled=policy == "governed")
 
     def frame():
@@ -78,13 +88,13 @@ def child(policy: str, frames: int, backward: bool) -> dict:
     return {"ms": statistics.median(times), "one_thread_share": used.count(1) / len(used)}
 
 
-def run_child(policy: str, load: str, frames: int, backward: bool) -> dict:
+def run_child(policy: str, load: str, frames: int, backward: bool, gemm: str = "float32") -> dict:
     from parta2.machine import apply_openmp_policy
 
     env = dict(os.environ)
     apply_openmp_policy(env)
     env.pop("OMP_NUM_THREADS", None)
-    cmd = [sys.executable, __file__, "--child", policy, "--frames", str(frames)]
+    cmd = [sys.executable, __file__, "--child", policy, "--frames", str(frames), "--gemm", gemm]
     if backward:
         cmd.append("--backward")
     spinner = None
@@ -108,12 +118,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--frames", type=int, default=5)
     p.add_argument("--json", type=Path, default=None)
-    p.add_argument("--child", choices=POLICIES, help=argparse.SUPPRESS)
+    p.add_argument("--gemm", choices=("float32", "bfloat16"), default="float32")
+    p.add_argument("--child", choices=POLICIES + (UNCAPPED,), help=argparse.SUPPRESS)
     p.add_argument("--backward", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        print(json.dumps(child(args.child, args.frames, args.backward)), flush=True)
+        print(json.dumps(child(args.child, args.frames, args.backward, args.gemm)), flush=True)
         return {}
+    policies = POLICIES + ((UNCAPPED,) if args.gemm == "bfloat16" else ())
     from parta2.machine import cpu_name
 
     print(f"CPU: {cpu_name()}; {os.cpu_count()} CPUs; load average before "
@@ -122,16 +134,16 @@ def main(argv: list[str] | None = None) -> dict:
     for _ in range(args.rounds):
         for kind in ("forward", "fwd+bwd"):
             for load in LOADS:
-                for policy in POLICIES:
-                    r = run_child(policy, load, args.frames, kind == "fwd+bwd")
+                for policy in policies:
+                    r = run_child(policy, load, args.frames, kind == "fwd+bwd", args.gemm)
                     runs.setdefault((kind, load, policy), []).append(r)
     out: dict = {}
-    print(f"{'ms per frame':14s} {'load':6s} " + " ".join(f"{p:>10s}" for p in POLICIES)
-          + "   governed on 1 thread   (rounds: " + " | ".join(POLICIES) + ")")
+    print(f"{'ms per frame':14s} {'load':6s} " + " ".join(f"{p:>10s}" for p in policies)
+          + "   governed on 1 thread   (rounds: " + " | ".join(policies) + ")")
     for kind in ("forward", "fwd+bwd"):
         for load in LOADS:
             row, each = [], []
-            for policy in POLICIES:
+            for policy in policies:
                 rs = runs[(kind, load, policy)]
                 ms = statistics.median(r["ms"] for r in rs)
                 out[f"{kind}/{load}/{policy}/ms"] = ms

@@ -38,6 +38,8 @@ products (AVX512-BF16, AMX) a bf16 GEMM of these shapes is 4-7x faster than floa
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 
 from .rulebook import Rulebook
@@ -51,6 +53,31 @@ MAX_REDUCTION = 256
 # mmap threshold, above which each allocation is fresh pages (the page faults cost more than
 # the gather itself).
 GROUP_ELEMENTS = 1 << 20
+
+
+#: Intra-op threads of a convolution with bf16 GEMMs on the CPU (``None``: torch's setting).
+#: Its GEMMs go in power-of-two pieces (:func:`_widened_bmm`) too small to share between two
+#: threads, and every gather, cast and scatter around them grew on 2 threads: the bf16 UNet
+#: forward of bench_sparse took 517 ms on 2 threads against 485 on 1, forward + backward
+#: 1273 against 870, and the demo model's UNet at inference 243 against 154 ms (AMD Zen 5,
+#: passive OpenMP; benchmarks/RESULTS.md). The engine is bitwise thread-independent, so
+#: this changes the time only. float32 GEMMs keep torch's setting (they gained 2-6 %).
+BF16_THREADS: int | None = 1
+
+
+@contextlib.contextmanager
+def _gemm_threads(gemm_dtype: torch.dtype | None, device: torch.device):
+    """``BF16_THREADS`` intra-op threads inside the block for bf16 GEMMs on the CPU."""
+    n = torch.get_num_threads()
+    if (gemm_dtype != torch.bfloat16 or BF16_THREADS is None or device.type != "cpu"
+            or n <= BF16_THREADS):
+        yield
+        return
+    torch.set_num_threads(BF16_THREADS)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -168,7 +195,8 @@ class _SparseConvFunction(torch.autograd.Function):
     def forward(ctx, features, weight, bias, rulebook: Rulebook, gemm_dtype):
         # The engine picks its own compute dtype (_compute_dtype: float32 for half inputs);
         # under autocast its GEMMs would be lowered to half while the accumulators stay float32.
-        with torch.autocast(features.device.type, enabled=False):
+        with torch.autocast(features.device.type, enabled=False), \
+                _gemm_threads(gemm_dtype, features.device):
             return _SparseConvFunction._forward(ctx, features, weight, bias, rulebook,
                                                 gemm_dtype)
 
@@ -208,7 +236,8 @@ class _SparseConvFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
-        with torch.autocast(grad_out.device.type, enabled=False):
+        with torch.autocast(grad_out.device.type, enabled=False), \
+                _gemm_threads(ctx.gemm_dtype, grad_out.device):
             return _SparseConvFunction._backward(ctx, grad_out)
 
     @staticmethod

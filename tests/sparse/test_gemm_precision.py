@@ -125,3 +125,28 @@ def test_model_config_sets_every_sparse_conv():
                if hasattr(m, "gemm_precision"))
     with pytest.raises(ValueError, match="sparse_gemm"):
         ModelConfig(sparse_gemm="bf16")
+
+
+@pytest.mark.parametrize("precision,inside", [("bfloat16", 1), ("float32", 2)])
+def test_bf16_convolutions_run_on_one_thread(sp, monkeypatch, precision, inside):
+    """bf16 GEMM convolutions run forward and backward on BF16_THREADS (1) threads on the CPU,
+    float32 ones on torch's count; the count is back afterwards (tests run on 2 threads)."""
+    import parta2.sparse.functional as functional
+
+    seen = []
+    real_bmm = functional._bmm
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real_bmm(*args, **kwargs)
+
+    monkeypatch.setattr(functional, "_bmm", spy)
+    x, conv = _subm_case(sp, 16, 32)
+    conv.gemm_precision = precision
+    feats = x.features.clone().requires_grad_(True)
+    out = conv(x.replace_feature(feats))
+    forward = len(seen)
+    out.features.sum().backward()
+    assert torch.get_num_threads() == 2
+    assert forward > 0 and len(seen) > forward  # forward and backward GEMMs both seen
+    assert set(seen) == {inside}
