@@ -63,6 +63,21 @@ def _median_ms(fn, runs: int) -> float:
     return statistics.median(times)
 
 
+def _time_layer(x: SparseTensor, w: torch.Tensor, g: torch.Tensor, sites: bool,
+                runs: int) -> tuple[float, float]:
+    """(forward ms without grad, forward + backward ms) of one path."""
+    def fwd():
+        with torch.no_grad():
+            sparse_flatten_linear(x, w, None, sites=sites)
+
+    def fwd_bwd():
+        feats = x.features.clone().requires_grad_(True)
+        sparse_flatten_linear(x.replace_feature(feats), w, None, sites=sites).backward(g)
+        w.grad = None
+
+    return _median_ms(fwd, runs), _median_ms(fwd_bwd, runs)
+
+
 def training_steps(checkpoint: str, data: str, steps: int) -> dict:
     from parta2.engine.build import default_components
     from parta2.engine.checkpoint import load_checkpoint, load_model_state
@@ -128,19 +143,8 @@ def main(argv: list[str] | None = None) -> dict:
                 torch.set_num_threads(threads)
                 row = {}
                 for sites in (True, False):
-                    def fwd():
-                        with torch.no_grad():
-                            sparse_flatten_linear(x, w, None, sites=sites)
-
-                    def fwd_bwd():
-                        feats = x.features.clone().requires_grad_(True)
-                        y = sparse_flatten_linear(x.replace_feature(feats), w, None, sites=sites)
-                        y.backward(g)
-                        w.grad = None
-
                     kind = "sites" if sites else "dense"
-                    row[f"{kind}_fwd"] = _median_ms(fwd, args.runs)
-                    row[f"{kind}_fwd_bwd"] = _median_ms(fwd_bwd, args.runs)
+                    row[f"{kind}_fwd"], row[f"{kind}_fwd_bwd"] = _time_layer(x, w, g, sites, args.runs)
                 key = f"{name}_R{r}_t{threads}"
                 print(f"{key}: {x.features.shape[0]} sites; forward sites {row['sites_fwd']:.1f} / "
                       f"dense {row['dense_fwd']:.1f} ms; fwd+bwd sites {row['sites_fwd_bwd']:.1f} / "

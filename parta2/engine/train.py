@@ -84,9 +84,9 @@ from parta2.engine.precise_bn import bn_layers, update_bn_stats
 from parta2.engine.runlog import RunLock, RunLog, clean_stale_temporaries, format_bytes
 from parta2.engine.sampler import SeededSampler, derive_seed
 from parta2.engine.threads import ThreadGovernor
-from parta2.sparse import upgrade_optimizer_state
 from parta2.errors import CheckpointError, ConfigError, Parta2Error
 from parta2.machine import apply_malloc_policy
+from parta2.sparse import upgrade_optimizer_state
 
 __all__ = [
     "TrainResult",

@@ -18,6 +18,7 @@ from torch import Tensor, nn
 from parta2.capture import capturing
 from parta2.geometry import nms_bev, nms_bev_multiclass
 from parta2.geometry.nms import nms_bev_graph
+from parta2.intra_op import SMALL_OPS, at_most
 from parta2.model.config import NMSConfig, ProposalConfig
 from parta2.structures import Proposals
 
@@ -80,6 +81,11 @@ class ProposalLayer(nn.Module):
         Returns:
             Proposals with (B, R, 7) rois, (B, R) roi_scores, (B, R) roi_labels (0 = padding).
         """
+        with at_most(SMALL_OPS, boxes.device):
+            return self._select(boxes, scores, labels, batch_idx, batch_size)
+
+    def _select(self, boxes: Tensor, scores: Tensor, labels: Tensor, batch_idx: Tensor,
+                batch_size: int) -> Proposals:
         mode = self.mode
         r = mode.post_max
         rois = boxes.new_zeros(batch_size, r, 7)

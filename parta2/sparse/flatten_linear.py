@@ -28,13 +28,13 @@ GEMM it replaces, whose 87 808-long reductions MKL splits between threads.
 
 from __future__ import annotations
 
-import contextlib
 import math
 
 import torch
 from torch import Tensor, nn
 
 from parta2.capture import capturing
+from parta2.intra_op import at_most
 
 from .functional import MAX_REDUCTION
 from .tensor import SparseTensor
@@ -64,19 +64,6 @@ def weight_to_dense(weight: Tensor) -> Tensor:
 SITE_THREADS: int | None = 1
 
 
-@contextlib.contextmanager
-def _site_threads(device: torch.device):
-    n = torch.get_num_threads()
-    if SITE_THREADS is None or device.type != "cpu" or n <= SITE_THREADS:
-        yield
-        return
-    torch.set_num_threads(SITE_THREADS)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
-
-
 def _mm_into(a: Tensor, b: Tensor, out: Tensor) -> None:
     """``out = a @ b`` with reductions of at most MAX_REDUCTION per call, summed in order."""
     red = a.shape[1]
@@ -91,7 +78,7 @@ class _SiteLinearFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, features: Tensor, weight: Tensor, bias: Tensor | None, frame: Tensor,
                 counts: list[int], batch_size: int):
-        with torch.autocast(features.device.type, enabled=False), _site_threads(features.device):
+        with torch.autocast(features.device.type, enabled=False), at_most(SITE_THREADS, features.device):
             x = features.to(weight.dtype).contiguous()
             per_site = x.new_empty(x.shape[0], weight.shape[2])
             start = 0
@@ -113,7 +100,7 @@ class _SiteLinearFunction(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor):
         x, weight, frame = ctx.saved_tensors
         need_x, need_w, need_b = ctx.needs_input_grad[:3]
-        with torch.autocast(grad_out.device.type, enabled=False), _site_threads(grad_out.device):
+        with torch.autocast(grad_out.device.type, enabled=False), at_most(SITE_THREADS, grad_out.device):
             g = grad_out.to(weight.dtype).contiguous().index_select(0, frame)  # (N, F) per site
             dx = x.new_empty(x.shape) if need_x else None
             dw = torch.empty_like(weight) if need_w else None

@@ -38,9 +38,9 @@ products (AVX512-BF16, AMX) a bf16 GEMM of these shapes is 4-7x faster than floa
 
 from __future__ import annotations
 
-import contextlib
-
 import torch
+
+from parta2.intra_op import at_most
 
 from .rulebook import Rulebook
 
@@ -65,19 +65,9 @@ GROUP_ELEMENTS = 1 << 20
 BF16_THREADS: int | None = 1
 
 
-@contextlib.contextmanager
 def _gemm_threads(gemm_dtype: torch.dtype | None, device: torch.device):
     """``BF16_THREADS`` intra-op threads inside the block for bf16 GEMMs on the CPU."""
-    n = torch.get_num_threads()
-    if (gemm_dtype != torch.bfloat16 or BF16_THREADS is None or device.type != "cpu"
-            or n <= BF16_THREADS):
-        yield
-        return
-    torch.set_num_threads(BF16_THREADS)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
+    return at_most(BF16_THREADS if gemm_dtype == torch.bfloat16 else None, device)
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:

@@ -31,13 +31,14 @@ and the CSR scatter take int32 indices).
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import torch
+
+from parta2.intra_op import at_most
 
 from .tensor import SparseTensor
 
@@ -57,18 +58,9 @@ MIN_CHUNK = 16
 BUILD_THREADS: int | None = 1
 
 
-@contextlib.contextmanager
 def _build_threads(device: torch.device):
     """``BUILD_THREADS`` intra-op threads inside the block (CPU tensors only)."""
-    n = torch.get_num_threads()
-    if BUILD_THREADS is None or device.type != "cpu" or n <= BUILD_THREADS:
-        yield
-        return
-    torch.set_num_threads(BUILD_THREADS)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
+    return at_most(BUILD_THREADS, device)
 
 
 def triple(value: int | Sequence[int], name: str) -> tuple[int, int, int]:

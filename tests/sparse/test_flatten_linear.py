@@ -63,7 +63,7 @@ def test_sites_equal_the_dense_linear_with_gradients(d, h, w, batch, occ, channe
     x, wt, b = _case((d, h, w), batch, occ, channels, out, seed)
     want = _grads(_reference, x, wt, b)
     for sites in (True, False):
-        got = _grads(lambda x, w, b: sparse_flatten_linear(x, w, b, sites=sites), x, wt, b)
+        got = _grads(lambda x, w, b, sites=sites: sparse_flatten_linear(x, w, b, sites=sites), x, wt, b)
         for g, e in zip(got, want):
             torch.testing.assert_close(g, e, rtol=1e-12, atol=1e-12)
 

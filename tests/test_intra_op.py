@@ -1,0 +1,52 @@
+"""parta2.intra_op.at_most, and the blocks of small ops that run under it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from parta2.intra_op import at_most
+
+
+@pytest.fixture
+def two_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_at_most_caps_and_restores(two_threads):
+    with at_most(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == 2
+    with pytest.raises(RuntimeError, match="inside"):
+        with at_most(1):
+            raise RuntimeError("inside")
+    assert torch.get_num_threads() == 2
+    for unchanged in (at_most(None), at_most(3), at_most(1, "meta")):
+        with unchanged:
+            assert torch.get_num_threads() == 2
+
+
+def test_the_proposal_layer_selects_on_one_thread(two_threads, monkeypatch):
+    from parta2.model import proposal_layer as pl
+
+    seen = []
+    real = pl.select_proposals
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pl, "select_proposals", spy)
+    from parta2.model.config import NMSConfig
+
+    layer = pl.ProposalLayer(pl.ProposalConfig(test=NMSConfig(9000, 100, 0.7, 0.0))).eval()
+    g = torch.Generator().manual_seed(0)
+    boxes = torch.cat([torch.rand(50, 3, generator=g) * 20, torch.full((50, 3), 2.0),
+                       torch.rand(50, 1, generator=g)], 1)
+    out = layer(boxes, torch.rand(50, generator=g), torch.ones(50, dtype=torch.int64),
+                torch.zeros(50, dtype=torch.int64), 1)
+    assert seen == [1] and torch.get_num_threads() == 2
+    assert int((out.roi_labels > 0).sum()) > 0
