@@ -7,7 +7,7 @@ own layer's package and the layers below; siblings of one rank do not import
 each other):
 
     0  version, errors, machine,       leaves: the version string, error types, the CPU's name,
-       capture                         whether a graph is being captured
+       capture, intra_op               whether a graph is being captured, fewer threads for a block
     1  config, structures              config machinery; Frame/Batch/Detections dataclasses
     2  geometry                        box maths
     3  sparse, ops                     sparse conv engine; voxelize, RoI-aware pooling
@@ -31,7 +31,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "parta2"
 
 RANKS = {
-    "version": 0, "errors": 0, "machine": 0, "capture": 0,
+    "version": 0, "errors": 0, "machine": 0, "capture": 0, "intra_op": 0,
     "config": 1, "structures": 1,
     "geometry": 2,
     "sparse": 3, "ops": 3,

@@ -8,14 +8,6 @@ import torch
 from parta2.intra_op import at_most
 
 
-@pytest.fixture
-def two_threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_at_most_caps_and_restores(two_threads):
     with at_most(1):
         assert torch.get_num_threads() == 1
@@ -29,17 +21,10 @@ def test_at_most_caps_and_restores(two_threads):
             assert torch.get_num_threads() == 2
 
 
-def test_the_proposal_layer_selects_on_one_thread(two_threads, monkeypatch):
+def test_the_proposal_layer_selects_on_one_thread(two_threads, thread_spy):
     from parta2.model import proposal_layer as pl
 
-    seen = []
-    real = pl.select_proposals
-
-    def spy(*args, **kwargs):
-        seen.append(torch.get_num_threads())
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(pl, "select_proposals", spy)
+    seen = thread_spy(pl, "select_proposals")
     from parta2.model.config import NMSConfig
 
     layer = pl.ProposalLayer(pl.ProposalConfig(test=NMSConfig(9000, 100, 0.7, 0.0))).eval()

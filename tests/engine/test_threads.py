@@ -17,15 +17,6 @@ from parta2.engine.threads import ThreadGovernor, read_cpu_busy, read_self_cpu
 HAS_PROC = Path("/proc/self/stat").is_file() and Path("/proc/stat").is_file()
 
 
-@pytest.fixture
-def two_threads():
-    """torch on 2 intra-op threads inside the test (``make test`` runs on 1)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
-    torch.set_num_threads(before)
-
-
 class FakeMachine:
     """A clock and CPU counters advanced by hand (seconds)."""
 

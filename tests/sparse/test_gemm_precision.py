@@ -128,19 +128,12 @@ def test_model_config_sets_every_sparse_conv():
 
 
 @pytest.mark.parametrize("precision,inside", [("bfloat16", 1), ("float32", 2)])
-def test_bf16_convolutions_run_on_one_thread(sp, monkeypatch, precision, inside):
+def test_bf16_convolutions_run_on_one_thread(sp, thread_spy, precision, inside):
     """bf16 GEMM convolutions run forward and backward on BF16_THREADS (1) threads on the CPU,
     float32 ones on torch's count; the count is back afterwards (tests run on 2 threads)."""
     import parta2.sparse.functional as functional
 
-    seen = []
-    real_bmm = functional._bmm
-
-    def spy(*args, **kwargs):
-        seen.append(torch.get_num_threads())
-        return real_bmm(*args, **kwargs)
-
-    monkeypatch.setattr(functional, "_bmm", spy)
+    seen = thread_spy(functional, "_bmm")
     x, conv = _subm_case(sp, 16, 32)
     conv.gemm_precision = precision
     feats = x.features.clone().requires_grad_(True)
