@@ -20,10 +20,10 @@ The site path runs on CPU tensors (one GEMM per occupied cell is cheaper than th
 GEMM there: benchmarks/RESULTS.md); on other devices and under graph capture the layer is
 the dense GEMM of the same weight, ``x.dense(channels_first=False).reshape(B, K·C) @
 weight.reshape(K·C, F)`` (no copy of the weight). Both give the same result up to float
-rounding. Unlike the convolutions of this package, the site path is *not* bitwise the same
-for every thread count: its GEMMs have as many rows as a cell has sites, and MKL rounds
-GEMMs of 5-11 rows differently on 1 and 2 threads (measured on AMD Zen 5) -- as the dense
-GEMM it replaces, whose 87 808-long reductions MKL splits between threads.
+rounding. The site path runs on ``SITE_THREADS`` (1) threads, so it gives the same bits
+whatever torch's thread count; on more, it would not: its GEMMs have as many rows as a cell
+has sites, and MKL rounds GEMMs of 5-11 rows differently on 1 and 2 threads (measured on AMD
+Zen 5), as it does the 87 808-long reductions of the dense GEMM, which it splits.
 """
 
 from __future__ import annotations

@@ -99,6 +99,17 @@ def test_wide_reductions_split_in_order():
         torch.testing.assert_close(g, e, rtol=1e-11, atol=1e-11)
 
 
+def test_bitwise_the_same_on_1_and_2_threads():
+    """The site path runs on SITE_THREADS (1) threads whatever torch's count."""
+    x, w, b = _case((7, 7, 7), 64, 0.14, 64, 32, seed=2, dtype=torch.float32)
+    runs = []
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        runs.append(_grads(lambda x, w, b: sparse_flatten_linear(x, w, b, sites=True), x, w, b))
+    for a, c in zip(*runs):
+        assert torch.equal(a, c)
+
+
 def test_module_loads_an_nn_linear_weight():
     """Checkpoints of a plain ``nn.Linear`` after ``dense()`` load into the layer unchanged in
     function."""
