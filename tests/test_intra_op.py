@@ -21,9 +21,14 @@ def test_at_most_caps_and_restores(two_threads):
             assert torch.get_num_threads() == 2
 
 
-def test_the_proposal_layer_selects_on_one_thread(two_threads, thread_spy):
+@pytest.mark.parametrize("cap,inside", [(1, 1), (None, 2)])
+def test_the_proposal_layer_selects_on_small_ops_threads(two_threads, thread_spy, monkeypatch,
+                                                          cap, inside):
+    """On SMALL_OPS threads (1 by default); the knob is read at each call."""
+    from parta2 import intra_op
     from parta2.model import proposal_layer as pl
 
+    monkeypatch.setattr(intra_op, "SMALL_OPS", cap)
     seen = thread_spy(pl, "select_proposals")
     from parta2.model.config import NMSConfig
 
@@ -33,5 +38,5 @@ def test_the_proposal_layer_selects_on_one_thread(two_threads, thread_spy):
                        torch.rand(50, 1, generator=g)], 1)
     out = layer(boxes, torch.rand(50, generator=g), torch.ones(50, dtype=torch.int64),
                 torch.zeros(50, dtype=torch.int64), 1)
-    assert seen == [1] and torch.get_num_threads() == 2
+    assert seen == [inside] and torch.get_num_threads() == 2
     assert int((out.roi_labels > 0).sum()) > 0

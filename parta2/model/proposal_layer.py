@@ -15,10 +15,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from parta2 import intra_op
 from parta2.capture import capturing
 from parta2.geometry import nms_bev, nms_bev_multiclass
 from parta2.geometry.nms import nms_bev_graph
-from parta2.intra_op import SMALL_OPS, at_most
 from parta2.model.config import NMSConfig, ProposalConfig
 from parta2.structures import Proposals
 
@@ -81,7 +81,7 @@ class ProposalLayer(nn.Module):
         Returns:
             Proposals with (B, R, 7) rois, (B, R) roi_scores, (B, R) roi_labels (0 = padding).
         """
-        with at_most(SMALL_OPS, boxes.device):
+        with intra_op.at_most(intra_op.SMALL_OPS, boxes.device):
             return self._select(boxes, scores, labels, batch_idx, batch_size)
 
     def _select(self, boxes: Tensor, scores: Tensor, labels: Tensor, batch_idx: Tensor,

@@ -57,6 +57,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from parta2 import intra_op
 from parta2 import sparse as sp
 from parta2.capture import capturing
 from parta2.geometry import (
@@ -67,7 +68,6 @@ from parta2.geometry import (
     points_to_box_frame,
 )
 from parta2.geometry.nms import nms_bev_graph
-from parta2.intra_op import SMALL_OPS, at_most
 from parta2.model.backbone import NormConfig, subm
 from parta2.model.config import LossWeights, ModelConfig, RoIHeadConfig
 from parta2.model.roi_coder import decode_refinement
@@ -369,7 +369,7 @@ class RoIHead(nn.Module):
     def predict(self, points: PointOutputs, rois: Tensor, roi_labels: Tensor, roi_batch: Tensor,
                 batch_size: int) -> RoIPredictions:
         """Score logits and residuals of R RoIs (R >= 1) sorted by frame."""
-        with at_most(SMALL_OPS, rois.device):
+        with intra_op.at_most(intra_op.SMALL_OPS, rois.device):
             pooled = pool_rois(points, self.pool_boxes(rois, roi_labels), roi_batch, batch_size,
                                self.cfg, self.pooled_part, self.part_frame)
         x = self.aggregation(pooled)  # (R, F) or the SparseTensor volumes of SparseAggregation
@@ -419,7 +419,7 @@ class RoIHead(nn.Module):
             preds = self.predict(points, rois, labels, b_idx, batch.batch_size)
             boxes = decode_refinement(preds.box_deltas.to(rois.dtype), rois, self.cfg.wrap_heading)
             scores = torch.sigmoid(preds.score_logits.to(rois.dtype))
-        with at_most(SMALL_OPS, boxes.device):
+        with intra_op.at_most(intra_op.SMALL_OPS, boxes.device):
             return postprocess(boxes, scores, labels, b_idx, batch.batch_size, self.cfg,
                                self.class_names, batch.frame_ids)
 
