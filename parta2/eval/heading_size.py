@@ -8,6 +8,11 @@ class in the same frame (greedy by score, 3D IoU >= ``MATCH_IOU``), then
   (radians, in [0, pi]); ``share_flipped``: matches more than 90 deg off (a box
   that fits but points backwards); ``median_axis_error``: the same with the
   direction ignored (in [0, pi/2]: how well the box's axis is found);
+- ``flipped_by_view``: ``share_flipped`` by the angle between the label's heading and the
+  line of sight from the sensor (folded to [0, 90] deg): ``end_on`` (< 30 deg: the front or
+  the back faces the sensor), ``oblique`` (30-60), ``side_on`` (> 60), each with its
+  ``cars`` and ``flipped`` share (None for none) -- whether the direction is found where the
+  car's ends are seen;
 - ``size_std_ratio``: std of the matched predictions' l, w, h over the std of the
   matched labels' (1: the detector reproduces the size spread; ~0: it predicts one
   size for all, the anchor's; the issue's target is >= 0.5);
@@ -33,6 +38,8 @@ from parta2.geometry import iou_3d
 
 MATCH_IOU = 0.5  # loose enough that a box with a wrong heading or size still matches
 MIN_SCORE = 0.3  # detections below this score are not matched (the demo draws >= 0.3)
+#: (name, from, to) degrees between a label's heading and the line of sight, folded to [0, 90].
+VIEW_BINS = (("end_on", 0.0, 30.0), ("oblique", 30.0, 60.0), ("side_on", 60.0, 90.001))
 
 
 def _boxes(types: Sequence[str], values: np.ndarray, cls: str) -> tuple[np.ndarray, np.ndarray]:
@@ -83,11 +90,20 @@ def heading_size_report(gt_annos: Sequence, det_annos: Sequence, cls: str = "Car
         return out | {"median_heading_error": None, "share_flipped": None,
                       "median_axis_error": None, "size_std_ratio": None}
     err = np.abs(np.angle(np.exp(1j * (det_m[:, 6] - gt_m[:, 6]))))
+    flipped = err > np.pi / 2
+    sight = np.abs(np.angle(np.exp(1j * (gt_m[:, 6] - np.arctan2(gt_m[:, 1], gt_m[:, 0])))))
+    view = np.degrees(np.minimum(sight, np.pi - sight))  # [0, 90]: 0 = seen end-on
+    by_view = {}
+    for name, lo, hi in VIEW_BINS:
+        sel = (view >= lo) & (view < hi)
+        by_view[name] = {"cars": int(sel.sum()),
+                         "flipped": float(flipped[sel].mean()) if sel.any() else None}
     gt_std = gt_m[:, 3:6].std(0)
     ratio = det_m[:, 3:6].std(0) / np.where(gt_std > 0, gt_std, np.nan)
     return out | {
         "median_heading_error": float(np.median(err)),
-        "share_flipped": float((err > np.pi / 2).mean()),
+        "share_flipped": float(flipped.mean()),
+        "flipped_by_view": by_view,
         "median_axis_error": float(np.median(np.minimum(err, np.pi - err))),
         "size_std_ratio": dict(zip("lwh", (float(r) for r in ratio))),
         "label_size_std": dict(zip("lwh", (float(v) for v in gt_all[:, 3:6].std(0)))),

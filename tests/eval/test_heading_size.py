@@ -49,6 +49,25 @@ def test_report_measures_heading_error_flips_and_size_spread():
         assert r["size_std_ratio"][k] == pytest.approx(0.5, rel=1e-6)
 
 
+def test_flips_are_counted_by_how_the_car_is_seen():
+    """Cars ahead of the sensor (camera z = 20 m, x = 0): heading along the line of sight
+    (ry = -pi/2: facing +z) is end-on, across it (ry = 0) side-on."""
+    gt = np.array([[0.0, 1.7, 20.0, 1.5, 1.6, 3.9, ry] for ry in
+                   (-np.pi / 2, np.pi / 2, -np.pi / 4, 0.0, np.pi)])
+    gt[:, 0] = [-20.0, -10.0, 0.0, 10.0, 20.0]  # apart; the line of sight moves with x
+    sight = np.arctan2(gt[:, 2], gt[:, 0])  # in the (x, z) plane of the geometry boxes
+    gt[:, 6] = -np.array([sight[0], sight[1] + np.pi, sight[2] + np.pi / 4, sight[3] + np.pi / 2,
+                          sight[4] - np.pi / 2])  # end-on, end-on, oblique, side-on, side-on
+    det = gt.copy()
+    det[[0, 3], 6] += np.pi  # one end-on and one side-on car backwards
+    types = ["Car"] * 5
+    r = heading_size_report([(types, _rows(gt))], [(types, _rows(det, np.ones(5)))])
+    v = r["flipped_by_view"]
+    assert v["end_on"] == {"cars": 2, "flipped": 0.5}
+    assert v["oblique"] == {"cars": 1, "flipped": 0.0}
+    assert v["side_on"] == {"cars": 2, "flipped": 0.5}
+
+
 def test_constant_size_predictions_have_ratio_zero_and_low_scores_are_not_matched():
     rng = np.random.default_rng(1)
     gt = _cars(rng, 20)
