@@ -16,7 +16,8 @@ import torch
 __all__ = ["at_most", "SMALL_OPS"]
 
 #: Threads of the blocks of small ops in the detector: the proposal layer (top-k, rotated
-#: NMS), RoI-aware pooling and the final NMS. With the demo model on 2 threads they took 17-19,
+#: NMS), RoI-aware pooling's forward (its backward in training runs on torch's count) and the
+#: final NMS. With the demo model on 2 threads they took 17-19,
 #: 20-27 and 4-5 ms per frame against 10-11, 16-19 and 3 on 1 (AMD Zen 5, passive OpenMP,
 #: benchmarks/bench_detector.py --checkpoint; benchmarks/RESULTS.md).
 SMALL_OPS: int | None = 1

@@ -88,7 +88,8 @@ def heading_size_report(gt_annos: Sequence, det_annos: Sequence, cls: str = "Car
                  "match_iou": min_iou, "min_score": min_score}
     if len(gt_m) == 0:
         return out | {"median_heading_error": None, "share_flipped": None,
-                      "median_axis_error": None, "size_std_ratio": None}
+                      "median_axis_error": None, "size_std_ratio": None,
+                      "flipped_by_view": None}
     err = np.abs(np.angle(np.exp(1j * (det_m[:, 6] - gt_m[:, 6]))))
     flipped = err > np.pi / 2
     sight = np.abs(np.angle(np.exp(1j * (gt_m[:, 6] - np.arctan2(gt_m[:, 1], gt_m[:, 0])))))

@@ -92,6 +92,13 @@ def test_a_shape_mismatch_is_named(weights):
         from_openpcdet(weights["anchor"], _template("anchor", ["model.backbone.input_channels=3"]))
 
 
+def test_a_first_fc_of_another_pooling_grid_is_named(weights):
+    """OpenPCDet's 12^3 pooling read by a 14^3 config: its first FC's 221 184 columns are no
+    whole number of 7^3 cells; the mismatch is listed, not a bare ValueError."""
+    with pytest.raises(OpenPCDetKeyError, match=r"shape mismatch: roi_head\.shared_fc_layer\.0\.weight"):
+        from_openpcdet(weights["anchor"], _template("anchor", ["model.roi_head.pool_size=[14,14,14]"]))
+
+
 def test_the_free_weights_do_not_fit_the_anchor_preset(weights):
     with pytest.raises(OpenPCDetKeyError) as info:
         from_openpcdet(weights["free"], _template("anchor"))
