@@ -194,9 +194,9 @@ def from_openpcdet(opc: Mapping[str, Tensor], template: Mapping[str, Tensor]) ->
         if key == FIRST_FC and v.dim() == 2:
             if layout is not None:
                 v = _swap_blocks(v, *layout)
-            cells = int(template[key].shape[0])
-            if template[key].dim() == 3 and v.shape[1] % cells == 0:  # Conv1d on the dense flattening
-                v = weight_from_dense(v, cells)  # (another grid: the shape check names it)
+            cell_major = template[key]
+            if cell_major.dim() == 3 and v.shape[1] % cell_major.shape[0] == 0:  # dense flattening
+                v = weight_from_dense(v, int(cell_major.shape[0]))  # (else the shape check names it)
         want = tuple(template[key].shape)
         if tuple(v.shape) != want:
             shapes.append(f"{name} {tuple(opc[name].shape)} -> {key} {want}")

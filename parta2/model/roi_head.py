@@ -344,13 +344,14 @@ class RoIHead(nn.Module):
         self.score_out = nn.Linear(int(cfg.cls_fc[-1]) if cfg.cls_fc else c, 1)
         self.box_out = nn.Linear(int(cfg.reg_fc[-1]) if cfg.reg_fc else c, 7)
         for m in self.modules():  # OpenPCDet init: xavier FCs, zero biases, small box output
-            if isinstance(m, (nn.Linear, sp.SparseFlattenLinear)):
-                if isinstance(m, nn.Linear):
-                    nn.init.xavier_normal_(m.weight)
-                else:  # the fans of the (F, C·K) Linear it computes, not of its 3-D weight
-                    nn.init.normal_(m.weight, std=math.sqrt(2.0 / (m.in_features + m.out_features)))
-                if m.bias is not None:
-                    nn.init.zeros_(m.bias)
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_normal_(m.weight)
+            elif isinstance(m, sp.SparseFlattenLinear):  # the fans of the (F, C·K) Linear it is
+                nn.init.normal_(m.weight, std=math.sqrt(2.0 / (m.in_features + m.out_features)))
+            else:
+                continue
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
         nn.init.normal_(self.box_out.weight, mean=0.0, std=BOX_INIT_STD)
 
     # ------------------------------------------------------------------ predict

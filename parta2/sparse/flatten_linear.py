@@ -36,7 +36,7 @@ from torch import Tensor, nn
 from parta2.capture import capturing
 from parta2.intra_op import at_most
 
-from .functional import MAX_REDUCTION
+from .functional import _mm  # out = a @ b, reductions split at MAX_REDUCTION, in order
 from .tensor import SparseTensor
 
 __all__ = ["SparseFlattenLinear", "sparse_flatten_linear", "weight_from_dense", "weight_to_dense",
@@ -64,14 +64,6 @@ def weight_to_dense(weight: Tensor) -> Tensor:
 SITE_THREADS: int | None = 1
 
 
-def _mm_into(a: Tensor, b: Tensor, out: Tensor) -> None:
-    """``out = a @ b`` with reductions of at most MAX_REDUCTION per call, summed in order."""
-    red = a.shape[1]
-    torch.mm(a[:, :MAX_REDUCTION], b[:MAX_REDUCTION], out=out)
-    for s in range(MAX_REDUCTION, red, MAX_REDUCTION):
-        out.addmm_(a[:, s:s + MAX_REDUCTION], b[s:s + MAX_REDUCTION])
-
-
 class _SiteLinearFunction(torch.autograd.Function):
     """Sites sorted by cell; ``counts[k]`` sites in cell k (a Python list)."""
 
@@ -84,7 +76,7 @@ class _SiteLinearFunction(torch.autograd.Function):
             start = 0
             for k, n in enumerate(counts):
                 if n:
-                    _mm_into(x[start:start + n], weight[k], per_site[start:start + n])
+                    _mm(x[start:start + n], weight[k], per_site[start:start + n])
                     start += n
             out = x.new_zeros(batch_size, weight.shape[2])
             if bias is not None:
@@ -112,9 +104,9 @@ class _SiteLinearFunction(torch.autograd.Function):
                     continue
                 gk = g[start:start + n]
                 if need_x:
-                    _mm_into(gk, weight[k].t(), dx[start:start + n])
+                    _mm(gk, weight[k].t(), dx[start:start + n])
                 if need_w:
-                    _mm_into(x[start:start + n].t(), gk, dw[k])
+                    _mm(x[start:start + n].t(), gk, dw[k])
                 start += n
             db = None
             if need_b and ctx.has_bias:
@@ -214,8 +206,8 @@ class SparseFlattenLinear(nn.Module):
 
 def upgrade_model_state(model: nn.Module, state: dict) -> dict:
     """``state`` (a ``model.state_dict()`` as saved) with the weight of every
-    :class:`SparseFlattenLinear` of ``model`` that was saved as an ``nn.Linear`` weight in the
-    cell-major layout (a new dict; the tensors of other keys are shared)."""
+    :class:`SparseFlattenLinear` of ``model`` that was saved as an ``nn.Linear`` weight turned
+    into the layer's cell-major layout (a new dict; the tensors of other keys are shared)."""
     out = dict(state)
     for name, m in model.named_modules():
         key = f"{name}.weight" if name else "weight"
