@@ -40,3 +40,79 @@ def test_the_proposal_layer_selects_on_small_ops_threads(two_threads, thread_spy
                 torch.zeros(50, dtype=torch.int64), 1)
     assert seen == [inside] and torch.get_num_threads() == 2
     assert int((out.roi_labels > 0).sum()) > 0
+
+
+def test_side_by_side_runs_the_blocks_at_once_on_half_the_threads(two_threads):
+    import threading
+
+    from parta2.intra_op import side_by_side
+
+    started = threading.Event()
+
+    def first():
+        assert started.wait(10), "the second block did not start while the first ran"
+        return threading.get_ident(), torch.get_num_threads()
+
+    def second():
+        started.set()
+        return threading.get_ident(), torch.get_num_threads(), torch.is_grad_enabled()
+
+    with torch.no_grad():
+        (id1, n1), (id2, n2, grad2) = side_by_side(first, second)
+    assert id1 == threading.get_ident() and id2 != id1
+    assert (n1, n2, grad2) == (1, 1, False)
+    assert torch.get_num_threads() == 2
+    with torch.inference_mode():
+        _, inference = side_by_side(lambda: None, torch.is_inference_mode_enabled)
+    assert inference
+
+
+@pytest.mark.parametrize("case", ["one thread", "switched off", "meta", "nested"])
+def test_side_by_side_runs_in_order_in_this_thread(two_threads, monkeypatch, case):
+    import threading
+
+    from parta2 import intra_op
+
+    device = "meta" if case == "meta" else "cpu"
+    if case == "one thread":
+        torch.set_num_threads(1)
+    if case == "switched off":
+        monkeypatch.setattr(intra_op, "SIDE_BY_SIDE", False)
+    order: list[int] = []
+
+    def block(i):
+        def run():
+            order.append(i)
+            return threading.get_ident()
+        return run
+
+    if case == "nested":
+        (a, b), _ = intra_op.side_by_side(
+            lambda: intra_op.side_by_side(block(1), block(2)), lambda: None)
+    else:
+        a, b = intra_op.side_by_side(block(1), block(2), device)
+    assert order == [1, 2] and a == b
+
+
+def test_side_by_side_errors(two_threads):
+    import time
+
+    from parta2.intra_op import side_by_side
+
+    done = []
+
+    def slow():
+        time.sleep(0.2)
+        done.append(True)
+
+    def fail(message):
+        def run():
+            raise ValueError(message)
+        return run
+
+    with pytest.raises(ValueError, match="first"):
+        side_by_side(fail("first"), slow)
+    assert done == [True]  # the second block had ended
+    with pytest.raises(ValueError, match="second"):
+        side_by_side(lambda: None, fail("second"))
+    assert torch.get_num_threads() == 2

@@ -18,11 +18,17 @@ forward's own pairs with mirrored weights, so no second set of scatter
 matrices) and reduces the weight gradient over the fixed ``chunk``-row blocks
 with one ``bmm`` per group followed by an in-order ``index_add_``.
 
+Two halves at once (:func:`parta2.intra_op.side_by_side`, with 2 or more threads on the
+CPU): the forward sums the row groups in two halves (:func:`_halving_cut`), each into its
+own buffer, the second then added to the first; the backward computes the input gradient
+and the weight gradient side by side.
+
 Determinism (CPU): every GEMM reduces over at most ``MAX_REDUCTION`` (<= 256)
 elements, which MKL never splits across threads; the CSR scatter sums each target
-row in a fixed order in one thread; chunk partial sums are added in index order.
-So outputs and gradients are bitwise identical for any ``torch.set_num_threads``
-(tested for 1 vs 2 threads). On CUDA no such guarantee is made.
+row in a fixed order in one thread; chunk partial sums are added in index order; the
+forward's two halves are cut by the rulebook alone and summed in one order, on one
+thread as on two. So outputs and gradients are bitwise identical for any
+``torch.set_num_threads`` (tested for 1 vs 2 threads). On CUDA no such guarantee is made.
 
 float16/bfloat16 features are computed in float32 and rounded once at the end.
 
@@ -40,7 +46,7 @@ from __future__ import annotations
 
 import torch
 
-from parta2.intra_op import at_most
+from parta2.intra_op import at_most, side_by_side
 
 from .rulebook import Rulebook
 
@@ -62,6 +68,8 @@ GROUP_ELEMENTS = 1 << 20
 #: 1273 against 870, and the demo model's UNet at inference 243 against 154 ms (AMD Zen 5,
 #: passive OpenMP; benchmarks/RESULTS.md). The engine is bitwise thread-independent, so
 #: this changes the time only. float32 GEMMs keep torch's setting (they gained 2-6 %).
+#: Either way the two halves of :func:`parta2.intra_op.side_by_side` split torch's count
+#: between them (one thread each on two), each capped so.
 BF16_THREADS: int | None = 1
 
 
@@ -174,6 +182,21 @@ def _weight_slices(weight: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return weight.to(dtype).reshape(cout, -1, cin).permute(1, 2, 0).contiguous()
 
 
+def _halving_cut(groups: list, centre_rows: int) -> int:
+    """The first group of the forward's second partial sum: groups ``[0, cut)`` and the
+    ``centre_rows`` of the submanifold centre make up about half of all rows (``len(groups)``:
+    one group, no second sum). It depends on the rulebook alone, so the sums, and their
+    rounding, are the same for any thread count."""
+    if len(groups) < 2:
+        return len(groups)
+    sizes = [stop - start for start, stop, _ in groups]
+    total, acc, cut = centre_rows + sum(sizes), centre_rows, 0
+    while cut < len(groups) and 2 * (acc + sizes[cut]) <= total + sizes[cut]:
+        acc += sizes[cut]
+        cut += 1
+    return cut
+
+
 def _group_rows(rb: Rulebook, channels: int) -> int:
     """Pair rows per group: blocks of <= GROUP_ELEMENTS elements, a multiple of the chunk."""
     rows = max(rb.chunk, GROUP_ELEMENTS // max(channels, 1))
@@ -185,13 +208,14 @@ class _SparseConvFunction(torch.autograd.Function):
     def forward(ctx, features, weight, bias, rulebook: Rulebook, gemm_dtype):
         # The engine picks its own compute dtype (_compute_dtype: float32 for half inputs);
         # under autocast its GEMMs would be lowered to half while the accumulators stay float32.
+        threads = torch.get_num_threads()  # shared by the two halves (side_by_side)
         with torch.autocast(features.device.type, enabled=False), \
                 _gemm_threads(gemm_dtype, features.device):
             return _SparseConvFunction._forward(ctx, features, weight, bias, rulebook,
-                                                gemm_dtype)
+                                                gemm_dtype, threads)
 
     @staticmethod
-    def _forward(ctx, features, weight, bias, rulebook: Rulebook, gemm_dtype):
+    def _forward(ctx, features, weight, bias, rulebook: Rulebook, gemm_dtype, threads):
         rb = rulebook
         dtype = _compute_dtype(features.dtype)
         gdt = dtype if gemm_dtype is None else gemm_dtype
@@ -199,24 +223,41 @@ class _SparseConvFunction(torch.autograd.Function):
         xq = x.to(gdt)  # the GEMM operand (x itself unless bf16 GEMMs)
         w = _weight_slices(weight, gdt)  # (K, Cin, Cout)
         cin, cout = w.shape[1], w.shape[2]
-        if rb.identity_offset is not None and x.shape[0]:
-            out = x.new_empty(rb.num_out, cout)
-            _mm(xq, w[rb.identity_offset], out)
-        else:
-            out = x.new_zeros(rb.num_out, cout)
-        if bias is not None:
-            out += bias.to(dtype)
-        if rb.num_pairs:
-            max_rows = _group_rows(rb, max(cin, cout))
-            scatter = rb.scatter_matrices(max_rows, "out", dtype)
-            rows_in = rb.in_rows
-            ch = rb.chunk
-            for (start, stop, _), s_out in zip(rb.groups(max_rows), scatter):
-                nc = (stop - start) // ch
-                xg = xq.index_select(0, rows_in[start:stop])
+        max_rows = _group_rows(rb, max(cin, cout))
+        groups = rb.groups(max_rows) if rb.num_pairs else []
+        scatter = rb.scatter_matrices(max_rows, "out", dtype) if groups else []
+        centre = rb.identity_offset is not None and x.shape[0] > 0
+        ch = rb.chunk
+
+        def add_pairs(target: torch.Tensor, lo: int, hi: int) -> torch.Tensor:
+            """target[out_rows] += x[in_rows] @ W[k] over the pairs of groups lo..hi-1."""
+            for (start, stop, _), s_out in zip(groups[lo:hi], scatter[lo:hi]):
+                xg = xq.index_select(0, rb.in_rows[start:stop])
                 wc = w.index_select(0, rb.chunk_offsets[start // ch:stop // ch])  # (nc,Cin,Cout)
-                yg = _bmm(xg.view(nc, ch, cin), wc, dtype).view(stop - start, cout)
-                out.addmm_(s_out, yg)  # out[out_rows] += yg, padding pairs left out
+                yg = _bmm(xg.view((stop - start) // ch, ch, cin), wc, dtype).view(stop - start, cout)
+                target.addmm_(s_out, yg)  # padding pairs left out
+            return target
+
+        def first_sum(hi: int) -> torch.Tensor:
+            """The centre offset, the bias and groups 0..hi-1."""
+            if centre:
+                out = x.new_empty(rb.num_out, cout)
+                _mm(xq, w[rb.identity_offset], out)
+            else:
+                out = x.new_zeros(rb.num_out, cout)
+            if bias is not None:
+                out += bias.to(dtype)
+            return add_pairs(out, 0, hi)
+
+        cut = _halving_cut(groups, x.shape[0] if centre else 0)
+        if cut == len(groups):
+            out = first_sum(cut)
+        else:  # two partial sums, added in this order whatever the thread count
+            out, rest = side_by_side(
+                lambda: first_sum(cut),
+                lambda: add_pairs(x.new_zeros(rb.num_out, cout), cut, len(groups)),
+                x.device, threads)
+            out += rest
         ctx.rulebook = rb
         ctx.gemm_dtype = gemm_dtype
         ctx.has_bias = bias is not None
@@ -226,12 +267,13 @@ class _SparseConvFunction(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_out):
+        threads = torch.get_num_threads()
         with torch.autocast(grad_out.device.type, enabled=False), \
                 _gemm_threads(ctx.gemm_dtype, grad_out.device):
-            return _SparseConvFunction._backward(ctx, grad_out)
+            return _SparseConvFunction._backward(ctx, grad_out, threads)
 
     @staticmethod
-    def _backward(ctx, grad_out):
+    def _backward(ctx, grad_out, threads):
         features, weight = ctx.saved_tensors
         rb: Rulebook = ctx.rulebook
         need_x, need_w, need_b = ctx.needs_input_grad[:3]
@@ -243,43 +285,63 @@ class _SparseConvFunction(torch.autograd.Function):
         g32 = grad_out.to(dtype).contiguous()  # (M, Cout)
         g = g32.to(gdt)
         k_vol, cin, cout = w.shape
-        dx = dw = None
-        if need_x:
-            if rb.identity_offset is not None and x.shape[0]:
+        has_centre = rb.identity_offset is not None and x.shape[0] > 0
+        max_rows = _group_rows(rb, max(cin, cout))
+        groups = rb.groups(max_rows) if rb.num_pairs else []
+        ch = rb.chunk
+        if rb.symmetric:
+            # Offset k's pairs reversed are offset K-1-k's (odd submanifold kernels): the
+            # transposed problem runs on the forward's own pairs and scatter matrices, with
+            # the mirrored weights -- no input-side scatter matrices to build.
+            rows_g, rows_x, side = rb.in_rows, rb.out_rows, "out"
+        else:
+            rows_g, rows_x, side = rb.out_rows, rb.in_rows, "in"
+
+        def offsets(start: int, stop: int) -> torch.Tensor:
+            offs = rb.chunk_offsets[start // ch:stop // ch]
+            return (k_vol - 1) - offs if rb.symmetric else offs
+
+        def input_grad() -> torch.Tensor:
+            if has_centre:
                 dx = g32.new_empty(rb.num_in, cin)
                 _mm(g, wt[rb.identity_offset], dx)
             else:
                 dx = g32.new_zeros(rb.num_in, cin)
-        if need_w:
+            if groups:
+                scatter = rb.scatter_matrices(max_rows, side, dtype)
+                for (start, stop, _), s_in in zip(groups, scatter):
+                    gg = g.index_select(0, rows_g[start:stop])  # (rows, Cout)
+                    wk = wt.index_select(0, offsets(start, stop))
+                    dxg = _bmm(gg.view((stop - start) // ch, ch, cout), wk, dtype)
+                    dx.addmm_(s_in, dxg.view(stop - start, cin))  # dx[rows] += dxg
+            return dx
+
+        def centre_weight_grad() -> torch.Tensor | None:
+            return tn_mm_det(x, g, ch, dtype).view(-1) if has_centre else None
+
+        def weight_grad(pads: list[torch.Tensor]) -> torch.Tensor:
+            """The weight gradient of the pairs (the centre offset's row left zero)."""
             dw = g32.new_zeros(k_vol, cin * cout)
-            if rb.identity_offset is not None and x.shape[0]:
-                dw[rb.identity_offset] += tn_mm_det(x, g, rb.chunk, dtype).view(-1)
-        if rb.num_pairs and (need_x or need_w):
-            max_rows = _group_rows(rb, max(cin, cout))
-            pads = rb.padding_positions(max_rows) if need_w else None
-            ch = rb.chunk
-            if rb.symmetric:
-                # Offset k's pairs reversed are offset K-1-k's (odd submanifold kernels): the
-                # transposed problem runs on the forward's own pairs and scatter matrices, with
-                # the mirrored weights -- no input-side scatter matrices to build.
-                rows_g, rows_x, side = rb.in_rows, rb.out_rows, "out"
-            else:
-                rows_g, rows_x, side = rb.out_rows, rb.in_rows, "in"
-            scatter = rb.scatter_matrices(max_rows, side, dtype) if need_x else None
-            for i, (start, stop, _) in enumerate(rb.groups(max_rows)):
-                c0, c1 = start // ch, stop // ch
-                offs = rb.chunk_offsets[c0:c1]
-                if rb.symmetric:
-                    offs = (k_vol - 1) - offs
-                gg = g.index_select(0, rows_g[start:stop])  # (rows, Cout)
-                if need_x:
-                    dxg = _bmm(gg.view(c1 - c0, ch, cout), wt.index_select(0, offs), dtype)
-                    dx.addmm_(scatter[i], dxg.view(stop - start, cin))  # dx[rows] += dxg
-                if need_w:
-                    gg.index_fill_(0, pads[i], 0)  # padding pairs add nothing
-                    xg = x.index_select(0, rows_x[start:stop])
-                    part = _chunked_tn(xg, gg, ch, dtype)  # (nc, Cin, Cout)
-                    dw.index_add_(0, offs, part.view(c1 - c0, -1))
+            for (start, stop, _), pad in zip(groups, pads):
+                gg = g.index_select(0, rows_g[start:stop]).index_fill_(0, pad, 0)  # no padding
+                xg = x.index_select(0, rows_x[start:stop])
+                part = _chunked_tn(xg, gg, ch, dtype)  # (nc, Cin, Cout)
+                dw.index_add_(0, offsets(start, stop), part.view(-1, cin * cout))
+            return dw
+
+        dx = dw = centre = None
+        if need_x and need_w:  # independent: the input gradient (and the centre offset's
+            # weight gradient) here, the pairs' weight gradient beside it
+            pads = rb.padding_positions(max_rows) if groups else []
+            (dx, centre), dw = side_by_side(lambda: (input_grad(), centre_weight_grad()),
+                                            lambda: weight_grad(pads), g.device, threads)
+        elif need_x:
+            dx = input_grad()
+        elif need_w:
+            dw = weight_grad(rb.padding_positions(max_rows) if groups else [])
+            centre = centre_weight_grad()
+        if centre is not None:  # no pair has the centre offset: its row is still zero
+            dw[rb.identity_offset] = centre
         grad_x = dx.to(features.dtype) if need_x else None
         grad_w = None
         if need_w:

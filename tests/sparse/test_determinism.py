@@ -59,3 +59,28 @@ def test_weight_gradient_chunk_reduction_is_exact_in_float64(sp):
     ref = torch.nn.functional.conv3d(x.dense(), sp.conv3d_weight(w), padding=1)
     sp.site_values(ref, x.indices).sum().backward()
     torch.testing.assert_close(conv.weight.grad, w.grad, rtol=1e-12, atol=1e-11)
+
+
+def test_forward_halves_and_gradients_side_by_side_bitwise(sp, monkeypatch):
+    """Small row groups, so every forward sums two halves: 1 thread, 2 threads side by side
+    and 2 threads one block after the other give the same bits."""
+    import parta2.sparse.functional as functional
+    from parta2 import intra_op
+
+    monkeypatch.setattr(functional, "GROUP_ELEMENTS", 1 << 14)
+    cuts = []
+    real_cut = functional._halving_cut
+
+    def spy(groups, centre_rows):
+        cut = real_cut(groups, centre_rows)
+        cuts.append((cut, len(groups)))
+        return cut
+
+    monkeypatch.setattr(functional, "_halving_cut", spy)
+    one = _run(sp, 1, torch.float32, 16, 48)
+    two = _run(sp, 2, torch.float32, 16, 48)
+    monkeypatch.setattr(intra_op, "SIDE_BY_SIDE", False)
+    serial = _run(sp, 2, torch.float32, 16, 48)
+    assert cuts and all(0 < cut < n for cut, n in cuts)
+    for a, b, c in zip(one, two, serial):
+        assert torch.equal(a, b) and torch.equal(a, c)

@@ -127,19 +127,31 @@ def test_model_config_sets_every_sparse_conv():
         ModelConfig(sparse_gemm="bf16")
 
 
-@pytest.mark.parametrize("precision,inside", [("bfloat16", 1), ("float32", 2)])
-def test_bf16_convolutions_run_on_one_thread(sp, thread_spy, precision, inside):
-    """bf16 GEMM convolutions run forward and backward on BF16_THREADS (1) threads on the CPU,
-    float32 ones on torch's count; the count is back afterwards (tests run on 2 threads)."""
+@pytest.mark.parametrize("precision", ["bfloat16", "float32"])
+def test_convolution_threads(sp, monkeypatch, precision):
+    """On 2 threads (the tests' count): the forward of a one-group rulebook runs its GEMMs on
+    BF16_THREADS (1) threads with bf16 operands, on torch's 2 with float32 ones; the
+    backward runs the input and the weight gradient side by side, one thread each, in two
+    Python threads; torch's count is back afterwards."""
+    import threading
+
     import parta2.sparse.functional as functional
 
-    seen = thread_spy(functional, "_bmm")
+    seen: list[tuple[int, int]] = []
+    real = functional._bmm
+
+    def spy(*args, **kwargs):
+        seen.append((torch.get_num_threads(), threading.get_ident()))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(functional, "_bmm", spy)
     x, conv = _subm_case(sp, 16, 32)
+    conv.bias = None  # the bias gradient is one more GEMM, after the blocks
     conv.gemm_precision = precision
     feats = x.features.clone().requires_grad_(True)
     out = conv(x.replace_feature(feats))
-    forward = len(seen)
+    forward, seen[:] = list(seen), []
     out.features.sum().backward()
     assert torch.get_num_threads() == 2
-    assert forward > 0 and len(seen) > forward  # forward and backward GEMMs both seen
-    assert set(seen) == {inside}
+    assert forward and {n for n, _ in forward} == {1 if precision == "bfloat16" else 2}
+    assert {n for n, _ in seen} == {1} and len({ident for _, ident in seen}) == 2
