@@ -44,7 +44,10 @@
 #   (AMD Zen 2), 30.8 and 42.3 (AMD Zen 5, seeds 0 and 1), and 60.9 / 66.7 with
 #   train.epochs=6 (`parta2 demo --epochs 6`, twice the time; docs/synthetic-data.md); with
 #   retro-reflectors on the cars 41.7 (one process), then in 2 processes 41.8 with bf16
-#   GEMMs (the demo: 11.0 and 14.3 minutes) and 48.9 in float32 (17.4 minutes; Zen 5, seed 0).
+#   GEMMs (the demo: 11.0 and 14.3 minutes) and 48.9 in float32 (17.4 minutes; Zen 5, seed 0);
+#   with the sparse convolutions' forward in two halves (other rounding) 52.3 in 9.8 minutes.
+#   The RPN stays float32: under bf16 autocast (model.rpn.bf16_autocast) its steps were 12 %
+#   shorter, and 4 epochs then gave 40.9 in 12.4 minutes (docs/synthetic-data.md).
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I
 #   features, docs/model-stage-two.md, but the whole demo with it gave 22.9 vs 25.9 with the
 #   old recipe: within the run-to-run spread, so the paper's head stays here.)

@@ -116,3 +116,28 @@ def test_side_by_side_errors(two_threads):
     with pytest.raises(ValueError, match="second"):
         side_by_side(lambda: None, fail("second"))
     assert torch.get_num_threads() == 2
+
+
+def _blocks_in_child(queue):
+    import threading
+
+    from parta2.intra_op import side_by_side
+
+    torch.set_num_threads(2)
+    a, b = side_by_side(threading.get_ident, threading.get_ident)
+    queue.put(a != b)
+
+
+def test_side_by_side_after_a_fork(two_threads):
+    """A forked child (a dataloader worker) has no helper thread: it starts its own."""
+    import multiprocessing as mp
+
+    from parta2.intra_op import side_by_side
+
+    side_by_side(lambda: None, lambda: None)  # the parent's helper thread exists
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_blocks_in_child, args=(queue,))
+    child.start()
+    child.join(60)
+    assert child.exitcode == 0 and queue.get(timeout=5) is True
