@@ -55,8 +55,9 @@ def at_most(threads: int | None, device: torch.device | str = "cpu") -> Iterator
 #: same bits either way. On 2 threads their halves side by side made the demo model's
 #: inference 447-475 ms per frame against 523-539 one after the other (557-560 on 1
 #: thread), and the bench_sparse UNet's float32 forward + backward 1135 against 1221 ms
-#: (1675 on 1; AMD Zen 5, passive OpenMP; benchmarks/RESULTS.md).
-SIDE_BY_SIDE: bool = True
+#: (1675 on 1; AMD Zen 5, passive OpenMP; benchmarks/RESULTS.md). The environment
+#: variable ``PARTA2_SIDE_BY_SIDE=0`` sets it off at import.
+SIDE_BY_SIDE: bool = os.environ.get("PARTA2_SIDE_BY_SIDE", "1").strip() != "0"
 
 _pool: tuple[int, ThreadPoolExecutor] | None = None
 _pool_lock = threading.Lock()

@@ -141,3 +141,17 @@ def test_side_by_side_after_a_fork(two_threads):
     child.start()
     child.join(60)
     assert child.exitcode == 0 and queue.get(timeout=5) is True
+
+
+@pytest.mark.parametrize("value,expected", [("0", False), ("1", True), (None, True)])
+def test_side_by_side_environment_switch(value, expected):
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "PARTA2_SIDE_BY_SIDE"}
+    if value is not None:
+        env["PARTA2_SIDE_BY_SIDE"] = value
+    out = subprocess.run([sys.executable, "-c", "import parta2.intra_op as m; print(m.SIDE_BY_SIDE)"],
+                         env=env, capture_output=True, text=True, check=True).stdout.strip()
+    assert out == str(expected)

@@ -23,7 +23,9 @@ weight.reshape(K·C, F)`` (no copy of the weight). Both give the same result up 
 rounding. The site path runs on ``SITE_THREADS`` (1) threads, so it gives the same bits
 whatever torch's thread count; on more, it would not: its GEMMs have as many rows as a cell
 has sites, and MKL rounds GEMMs of 5-11 rows differently on 1 and 2 threads (measured on AMD
-Zen 5), as it does the 87 808-long reductions of the dense GEMM, which it splits.
+Zen 5), as it does the 87 808-long reductions of the dense GEMM, which it splits. With 2
+or more threads the cells go in two halves side by side (:func:`parta2.intra_op.side_by_side`),
+each half's GEMMs on one thread: the same GEMMs, so the same bits.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ import torch
 from torch import Tensor, nn
 
 from parta2.capture import capturing
-from parta2.intra_op import at_most
+from parta2.intra_op import at_most, side_by_side
 
 from .functional import _mm  # out = a @ b, reductions split at MAX_REDUCTION, in order
 from .tensor import SparseTensor
@@ -60,8 +62,21 @@ def weight_to_dense(weight: Tensor) -> Tensor:
 #: Intra-op threads of the site path on the CPU (``None``: torch's setting). Its GEMMs have
 #: about ten rows: waking a second (passively waiting) thread for each cost more than it
 #: saved -- the demo layer's forward took 64 ms on 2 threads and 18 on 1 (AMD Zen 5,
-#: benchmarks/bench_flatten_linear.py).
+#: benchmarks/bench_flatten_linear.py). Its two halves of the cells side by side took 14-17 ms
+#: on 2 threads against 23-27 ms on 1.
 SITE_THREADS: int | None = 1
+
+
+def _halves(counts: list[int]) -> tuple[int, int]:
+    """``(cut, sites)``: cells ``[0, cut)`` hold ``sites`` sites, about half of them. Each
+    cell's GEMMs write rows and a weight slice of their own, so the halves can run side by
+    side (:func:`parta2.intra_op.side_by_side`) with the same bits as one after the other."""
+    half, acc = sum(counts) / 2, 0
+    for k, n in enumerate(counts):
+        if acc + n / 2 > half:
+            return k, acc
+        acc += n
+    return len(counts), acc
 
 
 class _SiteLinearFunction(torch.autograd.Function):
@@ -70,14 +85,21 @@ class _SiteLinearFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, features: Tensor, weight: Tensor, bias: Tensor | None, frame: Tensor,
                 counts: list[int], batch_size: int):
+        threads = torch.get_num_threads()  # shared by the two halves of the cells
         with torch.autocast(features.device.type, enabled=False), at_most(SITE_THREADS, features.device):
             x = features.to(weight.dtype).contiguous()
             per_site = x.new_empty(x.shape[0], weight.shape[2])
-            start = 0
-            for k, n in enumerate(counts):
-                if n:
-                    _mm(x[start:start + n], weight[k], per_site[start:start + n])
-                    start += n
+
+            def cells(lo: int, hi: int, start: int) -> None:
+                for k in range(lo, hi):
+                    n = counts[k]
+                    if n:
+                        _mm(x[start:start + n], weight[k], per_site[start:start + n])
+                        start += n
+
+            cut, at = _halves(counts)
+            side_by_side(lambda: cells(0, cut, 0), lambda: cells(cut, len(counts), at),
+                         features.device, threads)
             out = x.new_zeros(batch_size, weight.shape[2])
             if bias is not None:
                 out += bias
@@ -92,22 +114,30 @@ class _SiteLinearFunction(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor):
         x, weight, frame = ctx.saved_tensors
         need_x, need_w, need_b = ctx.needs_input_grad[:3]
+        counts = ctx.counts
+        threads = torch.get_num_threads()
         with torch.autocast(grad_out.device.type, enabled=False), at_most(SITE_THREADS, grad_out.device):
             g = grad_out.to(weight.dtype).contiguous().index_select(0, frame)  # (N, F) per site
             dx = x.new_empty(x.shape) if need_x else None
             dw = torch.empty_like(weight) if need_w else None
-            start = 0
-            for k, n in enumerate(ctx.counts):
-                if not n:
+
+            def cells(lo: int, hi: int, start: int) -> None:
+                for k in range(lo, hi):
+                    n = counts[k]
+                    if not n:
+                        if need_w:
+                            dw[k].zero_()
+                        continue
+                    gk = g[start:start + n]
+                    if need_x:
+                        _mm(gk, weight[k].t(), dx[start:start + n])
                     if need_w:
-                        dw[k].zero_()
-                    continue
-                gk = g[start:start + n]
-                if need_x:
-                    _mm(gk, weight[k].t(), dx[start:start + n])
-                if need_w:
-                    _mm(x[start:start + n].t(), gk, dw[k])
-                start += n
+                        _mm(x[start:start + n].t(), gk, dw[k])
+                    start += n
+
+            cut, at = _halves(counts)
+            side_by_side(lambda: cells(0, cut, 0), lambda: cells(cut, len(counts), at),
+                         grad_out.device, threads)
             db = None
             if need_b and ctx.has_bias:
                 db = grad_out.to(weight.dtype).sum(0)
