@@ -11,8 +11,9 @@
 #     convolutions where the CPU has native bf16: in two 1-thread processes 0.84 s per
 #     frame against 1.26 in float32 (and 1.85 for one 2-thread float32 process; AMD Zen 5,
 #     benchmarks/bench_train_layout.py). It learnt less per frame in two paired runs (Car 3D
-#     AP 41.8 vs 48.9 and 39.1 vs 49.8): `parta2 demo --sparse-gemm float32` buys that back
-#     in 1.5x the training time, past the 15 minutes (docs/synthetic-data.md);
+#     AP 41.8 vs 48.9 and 39.1 vs 49.8) and more in a third (52.3 vs 37.6): `parta2 demo
+#     --sparse-gemm float32` takes 1.5x the training time, past the 15 minutes
+#     (docs/synthetic-data.md);
 #   - 64 training RoIs per frame (of 256 proposals), shared FC 256 x 3 (OpenPCDet's
 #     PartA2 width; DESIGN.md's 512 x 3 doubles the largest weight matrix);
 #   - two jittered copies of every GT box as extra stage-II training RoIs (so stage II learns
@@ -45,7 +46,8 @@
 #   train.epochs=6 (`parta2 demo --epochs 6`, twice the time; docs/synthetic-data.md); with
 #   retro-reflectors on the cars 41.7 (one process), then in 2 processes 41.8 with bf16
 #   GEMMs (the demo: 11.0 and 14.3 minutes) and 48.9 in float32 (17.4 minutes; Zen 5, seed 0);
-#   with the sparse convolutions' forward in two halves (other rounding) 52.3 in 9.8 minutes.
+#   with the sparse convolutions' forward in two halves (other rounding) 52.3 in 9.8 minutes,
+#   and float32 GEMMs then 37.6 in 16.0: a third pair, the first won by bf16.
 #   The RPN stays float32: under bf16 autocast (model.rpn.bf16_autocast) its steps were 12 %
 #   shorter, and 4 epochs then gave 40.9 in 12.4 minutes (docs/synthetic-data.md).
 #   (roi_head.fc_norm: false with dropout 0 learnt stage-II refinement faster on frozen stage-I

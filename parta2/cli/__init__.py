@@ -406,8 +406,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "per process")
     s.add_argument("--sparse-gemm", choices=SPARSE_GEMM_CHOICES, default=None,
                    help="GEMM precision of the sparse convolutions (default auto: bfloat16 "
-                        "where the CPU has native bf16; float32 learnt more per frame in two "
-                        "paired runs and took 1.5x the training time: docs/synthetic-data.md)")
+                        "where the CPU has native bf16; float32 won two of three paired runs "
+                        "and took 1.5x the training time: docs/synthetic-data.md)")
     s.set_defaults(func=cmd_demo)
     for s in sub.choices.values():  # also after the command: parta2 detect ... --debug
         s.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,

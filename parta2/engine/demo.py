@@ -139,7 +139,7 @@ def run_demo(out: Path, fast: bool = False, epochs: int | None = None,
     ``procs``: training processes (default :func:`default_processes`), each with an equal
     share of the cores; every step then sees ``procs`` frames, so the same epochs take
     ``procs`` times fewer steps. ``sparse_gemm``: the sparse convolutions' GEMM precision
-    instead of the demo's ``auto`` (``float32`` learnt more per frame in two paired runs and
+    instead of the demo's ``auto`` (``float32`` won two of three paired runs and lost one, and
     took 1.5x the training time in benchmarks/bench_train_layout.py: docs/synthetic-data.md). ``components``: the model and data
     builders (tests)."""
     plan = FAST if fast else FULL
