@@ -21,7 +21,8 @@ child's median ms per frame (after 3 warm-up frames, which also give the governo
 first window). The governed rows give the share of frames it ran on 1 thread.
 ``--gemm bfloat16``: the convolutions with bf16 GEMMs (``set_gemm_precision``), which run on
 one thread whatever torch's count (``parta2.sparse.functional.BF16_THREADS``), and a fourth
-policy, ``2t, bf16 on 2``: 2 fixed threads with that cap lifted (the engine before it).
+policy, ``2t, bf16 on 2``: 2 fixed threads with that cap lifted and the halves one after the
+other (``intra_op.SIDE_BY_SIDE = False``): every op on 2 threads, the engine before both.
 ``main()`` returns the figures.
 """
 
@@ -52,12 +53,14 @@ def child(policy: str, frames: int, backward: bool, gemm: str = "float32") -> di
     from bench_sparse import _lib, build_unet, simulate_scan, voxelize
 
     import parta2.sparse.functional as sparse_functional
+    from parta2 import intra_op
     from parta2.engine.threads import ThreadGovernor
     from parta2.sparse import set_gemm_precision
 
     torch.set_num_threads(1 if policy == "1 thread" else 2)
     if policy == UNCAPPED:
         sparse_functional.BF16_THREADS = None
+        intra_op.SIDE_BY_SIDE = False
     torch.manual_seed(0)
     lib = _lib("torch")
     feats, idx = voxelize(simulate_scan())

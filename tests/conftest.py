@@ -19,12 +19,18 @@ def pytest_collection_modifyitems(session, config, items):
 
 
 @pytest.fixture
-def two_threads():
-    """torch on 2 intra-op threads inside the test (``make test`` runs on 1)."""
+def torch_threads():
+    """``torch_threads(n)``: torch on ``n`` intra-op threads for the rest of the test; the
+    count from before the test is back afterwards."""
     before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    yield
+    yield torch.set_num_threads
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def two_threads(torch_threads):
+    """torch on 2 intra-op threads inside the test (``make test`` runs on 1)."""
+    torch_threads(2)
 
 
 @pytest.fixture

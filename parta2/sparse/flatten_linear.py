@@ -97,7 +97,7 @@ class _SiteLinearFunction(torch.autograd.Function):
                         _mm(x[start:start + n], weight[k], per_site[start:start + n])
                         start += n
 
-            cut, at = _halves(counts)
+            cut, at = ctx.halves = _halves(counts)
             side_by_side(lambda: cells(0, cut, 0), lambda: cells(cut, len(counts), at),
                          features.device, threads)
             out = x.new_zeros(batch_size, weight.shape[2])
@@ -135,7 +135,7 @@ class _SiteLinearFunction(torch.autograd.Function):
                         _mm(x[start:start + n].t(), gk, dw[k])
                     start += n
 
-            cut, at = _halves(counts)
+            cut, at = ctx.halves
             side_by_side(lambda: cells(0, cut, 0), lambda: cells(cut, len(counts), at),
                          grad_out.device, threads)
             db = None

@@ -11,7 +11,6 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -19,11 +18,8 @@ from model_testkit import SCENE_BOXES, SCENE_LABELS, make_batch, surface_frame  
 
 
 @pytest.fixture(autouse=True)
-def single_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def single_thread(torch_threads):
+    torch_threads(1)
 
 
 @pytest.fixture
